@@ -26,7 +26,7 @@ _LAZY = {
     "MIBExtractor": "sb3_mib.encoders",
 }
 
-__all__ = ["SAC", "MIBSAC", "MIBExtractor", "MIBPolicy", "__version__", "register_envs"]
+__all__ = ["MIBSAC", "SAC", "MIBExtractor", "MIBPolicy", "__version__", "register_envs"]
 
 
 def __getattr__(name: str) -> Any:

@@ -1,0 +1,177 @@
+"""Encoders of the MIB model (paper Sec. 4.1, Eq. "encoding", and Appendix A).
+
+    c_t^i = e_i(o_t^i)            image encoder, SAC-AE's conv net        (:class:`ConvEncoder`)
+    c_t^p = e_p(o_t^p)            proprioception encoder, a 2-layer MLP   (:class:`VectorEncoder`)
+    j_t   = f(c_t^i, c_t^p)       fusion MLP: the features SAC's actor and critic take
+    z_t  ~ d_psi(z_t | c^i, c^p)  stochastic encoder: a diagonal Gaussian over the bottleneck
+
+:class:`MIBExtractor` holds all four, as an SB3 features extractor: ``forward`` returns ``j_t``,
+``bottleneck`` returns the mean and standard deviation of ``d_psi``. It takes any number of image and
+vector keys, so a third sensor (touch, depth) needs no new code.
+
+One deviation from the paper's text, on purpose: the paper says stride 1 for all four conv layers,
+but SAC-AE's code (which the paper says it uses) has stride 2 in the first; we follow SAC-AE.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import numpy as np
+import torch as th
+from gymnasium import spaces
+from stable_baselines3.common.preprocessing import is_image_space_channels_first
+from stable_baselines3.common.torch_layers import BaseFeaturesExtractor
+from torch import nn
+from torch.nn import functional as F
+
+
+def sac_ae_weight_init(module: nn.Module) -> None:
+    """SAC-AE's initialisation: orthogonal linear layers, delta-orthogonal convolutions, zero biases."""
+    if isinstance(module, nn.Linear):
+        nn.init.orthogonal_(module.weight.data)
+        if module.bias is not None:
+            module.bias.data.fill_(0.0)
+    elif isinstance(module, nn.Conv2d):
+        # Delta-orthogonal (Xiao et al. 2018): only the kernel's centre tap is non-zero.
+        module.weight.data.fill_(0.0)
+        module.bias.data.fill_(0.0)
+        mid = module.weight.size(2) // 2
+        nn.init.orthogonal_(module.weight.data[:, :, mid, mid], gain=nn.init.calculate_gain("relu"))
+
+
+class ConvEncoder(nn.Module):
+    """SAC-AE's image encoder: 4 conv layers (32 filters, 3x3, stride 2 then 1), Linear, LayerNorm, tanh.
+
+    :param observation_space: a channel-first image space ``(C, H, W)``
+    :param feature_dim: size of ``c_t^i`` (50 in the paper)
+    :param num_layers: number of conv layers (4 in the paper)
+    :param num_filters: filters per conv layer (32 in the paper)
+    """
+
+    def __init__(self, observation_space: spaces.Box, feature_dim: int = 50, num_layers: int = 4, num_filters: int = 32):
+        super().__init__()
+        n_channels = observation_space.shape[0]
+        layers: list[nn.Module] = [nn.Conv2d(n_channels, num_filters, 3, stride=2), nn.ReLU()]
+        for _ in range(num_layers - 1):
+            layers += [nn.Conv2d(num_filters, num_filters, 3, stride=1), nn.ReLU()]
+        self.convs = nn.Sequential(*layers, nn.Flatten())
+        with th.no_grad():
+            n_flatten = self.convs(th.zeros(1, *observation_space.shape)).shape[1]
+        self.head = nn.Sequential(nn.Linear(n_flatten, feature_dim), nn.LayerNorm(feature_dim), nn.Tanh())
+
+    def forward(self, image: th.Tensor) -> th.Tensor:
+        # `image` is already scaled to [0, 1] by SB3's preprocess_obs.
+        return self.head(self.convs(image))
+
+
+class VectorEncoder(nn.Sequential):
+    """Proprioception encoder e_p: Linear(d, 512) -> ReLU -> Linear(512, 50) (paper Appendix A)."""
+
+    def __init__(self, input_dim: int, feature_dim: int = 50, hidden_dim: int = 512):
+        super().__init__(nn.Linear(input_dim, hidden_dim), nn.ReLU(), nn.Linear(hidden_dim, feature_dim))
+
+
+def _check_image_space(key: str, space: spaces.Space) -> spaces.Box:
+    if not isinstance(space, spaces.Box) or len(space.shape) != 3:
+        shape = getattr(space, "shape", None)
+        raise ValueError(f"Image key {key!r} must be a 3-D Box (C, H, W); got {type(space).__name__} of shape {shape}.")
+    if space.dtype != np.uint8:
+        raise ValueError(
+            f"Image key {key!r} must be uint8 in [0, 255]; got dtype {space.dtype}. "
+            "Keep raw pixels in the observation (the policy divides by 255), or list the key in vector_keys."
+        )
+    if not is_image_space_channels_first(space):
+        raise ValueError(
+            f"Image key {key!r} has shape {space.shape}, which looks channel-last (H, W, C); MIB expects channel-first "
+            "(C, H, W) with stacked frames along C. Transpose it in the env (e.g. gymnasium.wrappers.TransformObservation) "
+            "or let SB3's VecTransposeImage do it."
+        )
+    return space
+
+
+def _check_vector_space(key: str, space: spaces.Space) -> spaces.Box:
+    if not isinstance(space, spaces.Box) or len(space.shape) != 1:
+        shape = getattr(space, "shape", None)
+        raise ValueError(f"Vector key {key!r} must be a 1-D Box; got {type(space).__name__} of shape {shape}.")
+    return space
+
+
+class MIBExtractor(BaseFeaturesExtractor):
+    """The MIB model's encoders as an SB3 features extractor for Dict observations.
+
+    ``forward(obs)`` returns the joint representation ``j_t`` (``features_dim``), which SAC's actor and
+    critic take; ``bottleneck(j_t)`` returns ``(mean, std)`` of the stochastic encoder ``d_psi``.
+
+    :param observation_space: a ``spaces.Dict`` holding at least the keys named below
+    :param image_keys: keys of uint8 channel-first images, each encoded by its own :class:`ConvEncoder`;
+        ``()`` gives the paper's Non-Img ablation
+    :param vector_keys: keys of 1-D vectors (proprioception, touch, ...), each encoded by a :class:`VectorEncoder`;
+        ``()`` gives the paper's Non-Prop ablation
+    :param features_dim: size of ``j_t`` (50)
+    :param latent_dim: size of the bottleneck ``z_t`` (50)
+    :param encoder_feature_dim: size of each per-modality code ``c_t`` (50)
+    :param vector_hidden_dim: hidden width of the vector encoders (512)
+    :param fusion_hidden_dim: hidden width of the fusion MLP and the stochastic encoder (1024)
+    """
+
+    def __init__(
+        self,
+        observation_space: spaces.Dict,
+        image_keys: Sequence[str] = ("image",),
+        vector_keys: Sequence[str] = ("proprio",),
+        features_dim: int = 50,
+        latent_dim: int = 50,
+        encoder_feature_dim: int = 50,
+        vector_hidden_dim: int = 512,
+        fusion_hidden_dim: int = 1024,
+    ):
+        super().__init__(observation_space, features_dim)
+        if not isinstance(observation_space, spaces.Dict):
+            raise ValueError(
+                f"MIBExtractor needs a Dict observation space (e.g. {{'image', 'proprio'}}); got {observation_space}."
+            )
+        image_keys, vector_keys = tuple(image_keys), tuple(vector_keys)
+        if not image_keys and not vector_keys:
+            raise ValueError("MIBExtractor needs at least one image key or vector key.")
+        for key in image_keys + vector_keys:
+            if key not in observation_space.spaces:
+                kind = "image_keys" if key in image_keys else "vector_keys"
+                raise ValueError(
+                    f"The observation has no key {key!r} (it has {sorted(observation_space.spaces)}). "
+                    f"Pass {kind}=(...) naming your keys, or {kind}=() to leave that modality out."
+                )
+            if isinstance(observation_space[key], spaces.Dict):
+                raise ValueError(f"Key {key!r} holds a nested Dict space; flatten it into top-level keys first.")
+        self.image_keys, self.vector_keys = image_keys, vector_keys
+        self.latent_dim = latent_dim
+
+        self.encoders = nn.ModuleDict()
+        for key in image_keys:
+            self.encoders[key] = ConvEncoder(_check_image_space(key, observation_space[key]), encoder_feature_dim)
+        for key in vector_keys:
+            space = _check_vector_space(key, observation_space[key])
+            self.encoders[key] = VectorEncoder(space.shape[0], encoder_feature_dim, vector_hidden_dim)
+        joint_input_dim = encoder_feature_dim * len(self.encoders)
+        self.fusion = nn.Sequential(
+            nn.Linear(joint_input_dim, fusion_hidden_dim), nn.ReLU(), nn.Linear(fusion_hidden_dim, features_dim)
+        )
+        # d_psi outputs the mean and the pre-activation of the std of the diagonal Gaussian over z_t.
+        self.stochastic = nn.Sequential(
+            nn.Linear(features_dim, fusion_hidden_dim), nn.ReLU(), nn.Linear(fusion_hidden_dim, 2 * latent_dim)
+        )
+        self.apply(sac_ae_weight_init)
+
+    def forward(self, observations: dict[str, th.Tensor]) -> th.Tensor:  # type: ignore[override]
+        """The joint representation ``j_t = f(c_t^i, c_t^p)``."""
+        codes = [encoder(observations[key]) for key, encoder in self.encoders.items()]
+        return self.fusion(th.cat(codes, dim=1))
+
+    def bottleneck(self, joint: th.Tensor) -> tuple[th.Tensor, th.Tensor]:
+        """Mean and standard deviation of ``d_psi(z_t | c_t^i, c_t^p)`` given ``j_t``.
+
+        The std is ``softplus(x - 5)``, the deep-VIB parametrisation (Alemi et al., 2017), so that z_t starts
+        nearly deterministic and the InfoNCE term can learn before the KL term widens it.
+        """
+        mean, pre_std = self.stochastic(joint).chunk(2, dim=1)
+        return mean, F.softplus(pre_std - 5.0) + 1e-6

@@ -1,0 +1,217 @@
+"""MIBPolicy: SAC's actor and critic on the MIB joint representation j_t, plus the MIB heads.
+
+Gradient routing follows SAC-AE (and the paper, Sec. 4.3): the critic loss and the MIB loss train the
+encoders; the actor sees j_t detached. SB3's ``share_features_extractor=True`` does the opposite (the
+actor loss trains the shared extractor and the critic's copy runs without gradient), so this policy
+exposes feature-level methods (:meth:`MIBActor.action_log_prob_from_features`, :meth:`MIBPolicy.q_values`)
+that :class:`sb3_mib.SAC` calls with the features it computed once.
+
+Modules (online; targets are EMA copies):
+
+    encoder          MIBExtractor: e_i, e_p, fusion f, stochastic encoder d_psi   target: critic_target.features_extractor
+    actor            MLP on j_t (detached), tanh-squashed Gaussian, log-std in [-10, 2]
+    critic           two Q MLPs on (j_t, a), sharing the encoder                   target: critic_target (Q EMA 0.01)
+    prediction_head  m_eta: Linear(|z| + |A|, 50)
+    projection_head  l_delta: Linear(50, 1024) ReLU Linear(1024, 50)              target: projection_head_target
+    score_weight     W, a learnable 50 x 50 matrix
+"""
+
+from __future__ import annotations
+
+import contextvars
+import copy
+import warnings
+from collections.abc import Iterator
+from typing import Any
+
+import torch as th
+from gymnasium import spaces
+from stable_baselines3.common.preprocessing import get_action_dim
+from stable_baselines3.common.type_aliases import PyTorchObs, Schedule
+from stable_baselines3.sac.policies import Actor, SACPolicy
+from torch import nn
+
+from sb3_mib.encoders import MIBExtractor, sac_ae_weight_init
+
+# Set by sb3_mib.SAC while it builds its policy, so that other algorithms get a clear warning.
+building_for_mib: contextvars.ContextVar[bool] = contextvars.ContextVar("building_for_mib", default=False)
+
+
+class MIBActor(Actor):
+    """SB3's SAC actor with SAC-AE's log-std squashing: ``tanh`` then an affine map onto ``[log_std_min, log_std_max]``.
+
+    :param log_std_bounds: ``(min, max)`` of the log standard deviation ((-10, 2) in SAC-AE and the paper)
+    """
+
+    def __init__(self, *args: Any, log_std_bounds: tuple[float, float] = (-10.0, 2.0), **kwargs: Any):
+        super().__init__(*args, **kwargs)
+        self.log_std_bounds = tuple(log_std_bounds)
+
+    def _get_constructor_parameters(self) -> dict[str, Any]:
+        data = super()._get_constructor_parameters()
+        data["log_std_bounds"] = self.log_std_bounds
+        return data
+
+    def dist_params_from_features(self, features: th.Tensor) -> tuple[th.Tensor, th.Tensor, dict[str, th.Tensor]]:
+        """Mean and log-std of the action distribution given j_t."""
+        latent_pi = self.latent_pi(features)
+        mean_actions = self.mu(latent_pi)
+        log_std_min, log_std_max = self.log_std_bounds
+        log_std = log_std_min + 0.5 * (log_std_max - log_std_min) * (th.tanh(self.log_std(latent_pi)) + 1.0)
+        return mean_actions, log_std, {}
+
+    def get_action_dist_params(self, obs: PyTorchObs) -> tuple[th.Tensor, th.Tensor, dict[str, th.Tensor]]:
+        return self.dist_params_from_features(self.extract_features(obs, self.features_extractor))
+
+    def action_log_prob_from_features(self, features: th.Tensor) -> tuple[th.Tensor, th.Tensor]:
+        """A reparameterised action and its log-probability given j_t (pass it detached to keep the encoder out)."""
+        mean_actions, log_std, kwargs = self.dist_params_from_features(features)
+        return self.action_dist.log_prob_from_params(mean_actions, log_std, **kwargs)
+
+
+class MIBPolicy(SACPolicy):
+    """SAC policy on the MIB joint representation; train it with :class:`sb3_mib.SAC`.
+
+    :param observation_space: a Dict space with the image and vector keys named in ``features_extractor_kwargs``
+    :param action_space: a Box action space
+    :param lr_schedule: learning-rate schedule of the actor and the critic (which also trains the encoders)
+    :param net_arch: hidden layers of the actor and of each Q network ([1024, 1024] as SAC-AE)
+    :param activation_fn: activation of the actor and critic MLPs
+    :param log_std_bounds: bounds of the actor's log standard deviation
+    :param features_extractor_class: the encoder class (:class:`MIBExtractor` or a subclass)
+    :param features_extractor_kwargs: its arguments, e.g. ``{"image_keys": ()}`` for the Non-Img ablation
+    :param image_keys: shortcut for ``features_extractor_kwargs["image_keys"]``
+    :param vector_keys: shortcut for ``features_extractor_kwargs["vector_keys"]``
+    :param projection_hidden_dim: hidden width of the projection head l_delta (1024)
+    :param normalize_images: divide images by 255 (SB3's preprocessing)
+    :param optimizer_class: optimizer of the actor and the critic
+    :param optimizer_kwargs: its extra arguments
+    :param n_critics: number of Q networks (2)
+    :param share_features_extractor: must stay True: actor and critic share the MIB encoder
+    :param kwargs: other :class:`SACPolicy` arguments (``use_sde``, ``log_std_init``, ...)
+    """
+
+    actor: MIBActor
+    features_extractor: MIBExtractor
+
+    def __init__(
+        self,
+        observation_space: spaces.Space,
+        action_space: spaces.Box,
+        lr_schedule: Schedule,
+        net_arch: list[int] | dict[str, list[int]] | None = None,
+        activation_fn: type[nn.Module] = nn.ReLU,
+        log_std_bounds: tuple[float, float] = (-10.0, 2.0),
+        features_extractor_class: type[MIBExtractor] = MIBExtractor,
+        features_extractor_kwargs: dict[str, Any] | None = None,
+        image_keys: tuple[str, ...] | list[str] | None = None,
+        vector_keys: tuple[str, ...] | list[str] | None = None,
+        projection_hidden_dim: int = 1024,
+        normalize_images: bool = True,
+        optimizer_class: type[th.optim.Optimizer] = th.optim.Adam,
+        optimizer_kwargs: dict[str, Any] | None = None,
+        n_critics: int = 2,
+        share_features_extractor: bool = True,
+        **kwargs: Any,
+    ):
+        if not isinstance(observation_space, spaces.Dict):
+            raise ValueError(
+                f"MIBPolicy needs a Dict observation space with an image and a vector key; got {observation_space}."
+            )
+        if not share_features_extractor:
+            raise ValueError(
+                "MIBPolicy shares one MIB encoder between actor and critic: share_features_extractor must be True."
+            )
+        if not building_for_mib.get():
+            warnings.warn(
+                "MIBPolicy is being built outside sb3_mib.SAC: the MIB objective (KL + InfoNCE) is NOT trained there, "
+                "and the encoders are routed as SB3's SAC does. Use `from sb3_mib import SAC` to train MIB.",
+                stacklevel=2,
+            )
+        features_extractor_kwargs = dict(features_extractor_kwargs or {})
+        if image_keys is not None:
+            features_extractor_kwargs["image_keys"] = tuple(image_keys)
+        if vector_keys is not None:
+            features_extractor_kwargs["vector_keys"] = tuple(vector_keys)
+        self.log_std_bounds = tuple(log_std_bounds)
+        self.projection_hidden_dim = projection_hidden_dim
+        super().__init__(
+            observation_space,
+            action_space,
+            lr_schedule,
+            net_arch=[1024, 1024] if net_arch is None else net_arch,
+            activation_fn=activation_fn,
+            features_extractor_class=features_extractor_class,
+            features_extractor_kwargs=features_extractor_kwargs,
+            normalize_images=normalize_images,
+            optimizer_class=optimizer_class,
+            optimizer_kwargs=optimizer_kwargs,
+            n_critics=n_critics,
+            share_features_extractor=True,
+            **kwargs,
+        )
+
+    def _build(self, lr_schedule: Schedule) -> None:
+        self.actor = self.make_actor()
+        self.encoder = self.actor.features_extractor
+        # The actor sees j_t detached: its optimizer holds the actor's own layers only.
+        self.actor.optimizer = self.optimizer_class(
+            self._without_encoder(self.actor),
+            lr=lr_schedule(1),
+            **self.optimizer_kwargs,  # type: ignore[call-arg]
+        )
+        self.critic = self.make_critic(features_extractor=self.encoder)
+        # The critic loss trains the encoders up to j_t (SAC-AE), not the stochastic encoder.
+        critic_parameters = [p for n, p in self.critic.named_parameters() if not n.startswith("features_extractor.stochastic")]
+        self.critic.optimizer = self.optimizer_class(critic_parameters, lr=lr_schedule(1), **self.optimizer_kwargs)  # type: ignore[call-arg]
+        # The critic target has its own copy of the whole encoder (up to z): the paper's target encoders.
+        self.critic_target = self.make_critic(features_extractor=None)
+        self.critic_target.load_state_dict(self.critic.state_dict())
+        self.critic_target.set_training_mode(False)
+
+        latent_dim = self.encoder.latent_dim
+        self.prediction_head = nn.Linear(latent_dim + get_action_dim(self.action_space), latent_dim)
+        self.projection_head = nn.Sequential(
+            nn.Linear(latent_dim, self.projection_hidden_dim), nn.ReLU(), nn.Linear(self.projection_hidden_dim, latent_dim)
+        )
+        self.prediction_head.apply(sac_ae_weight_init)
+        self.projection_head.apply(sac_ae_weight_init)
+        self.projection_head_target = copy.deepcopy(self.projection_head).requires_grad_(False)
+        self.score_weight = nn.Parameter(th.rand(latent_dim, latent_dim))  # CURL's initialisation of W
+        self.critic_target.requires_grad_(False)
+
+    def make_actor(self, features_extractor: Any = None) -> MIBActor:
+        actor_kwargs = self._update_features_extractor(self.actor_kwargs, features_extractor)
+        return MIBActor(**actor_kwargs, log_std_bounds=self.log_std_bounds).to(self.device)
+
+    @staticmethod
+    def _without_encoder(module: nn.Module) -> list[nn.Parameter]:
+        return [p for n, p in module.named_parameters() if not n.startswith("features_extractor.")]
+
+    def _get_constructor_parameters(self) -> dict[str, Any]:
+        data = super()._get_constructor_parameters()
+        data.update(log_std_bounds=self.log_std_bounds, projection_hidden_dim=self.projection_hidden_dim)
+        return data
+
+    @property
+    def target_encoder(self) -> MIBExtractor:
+        """The EMA copy of the encoder (up to z) used on next observations."""
+        return self.critic_target.features_extractor  # type: ignore[return-value]
+
+    def mib_parameters(self) -> Iterator[nn.Parameter]:
+        """What the MIB loss trains: e_i, e_p, f, d_psi, m_eta, l_delta and W (paper Eq. "loss")."""
+        yield from self.encoder.parameters()
+        yield from self.prediction_head.parameters()
+        yield from self.projection_head.parameters()
+        yield self.score_weight
+
+    def q_values(self, features: th.Tensor, actions: th.Tensor, target: bool = False) -> th.Tensor:
+        """``[B, n_critics]`` Q-values of given features (online or target Q networks)."""
+        critic = self.critic_target if target else self.critic
+        q_input = th.cat([features, actions], dim=1)
+        return th.cat([q_net(q_input) for q_net in critic.q_networks], dim=1)
+
+    def set_training_mode(self, mode: bool) -> None:
+        super().set_training_mode(mode)
+        self.prediction_head.train(mode)
+        self.projection_head.train(mode)

@@ -1,0 +1,74 @@
+"""Shared fixtures: a tiny Dict env with a frame-stacked uint8 image and a proprio vector, so algorithms run in seconds."""
+
+from __future__ import annotations
+
+import gymnasium as gym
+import numpy as np
+import pytest
+from gymnasium import spaces
+
+
+class TinyMultimodalEnv(gym.Env):
+    """A point that must move to a goal shown only in the image; its velocity is in the proprio vector.
+
+    The observation follows sb3-mib's contract: ``image`` is uint8 ``(3 * frame_stack, size, size)``
+    channel-first, frames stacked oldest first, the stack filled with the first frame at reset;
+    ``proprio`` is float32. The next frame depends on the action, so (z_t, a_t) predicts z_{t+1}.
+    """
+
+    metadata = {"render_modes": []}
+
+    def __init__(self, size: int = 16, frame_stack: int = 3, proprio_dim: int = 4, episode_length: int = 20):
+        self.size, self.frame_stack, self.episode_length = size, frame_stack, episode_length
+        self.observation_space = spaces.Dict(
+            {
+                "image": spaces.Box(0, 255, (3 * frame_stack, size, size), np.uint8),
+                "proprio": spaces.Box(-np.inf, np.inf, (proprio_dim,), np.float32),
+            }
+        )
+        self.action_space = spaces.Box(-1.0, 1.0, (2,), np.float32)
+        self.proprio_dim = proprio_dim
+
+    def _frame(self) -> np.ndarray:
+        frame = np.zeros((3, self.size, self.size), np.uint8)
+        row, col = np.clip(((self.position + 1) / 2 * (self.size - 1)).round().astype(int), 0, self.size - 1)
+        goal_row, goal_col = np.clip(((self.goal + 1) / 2 * (self.size - 1)).round().astype(int), 0, self.size - 1)
+        frame[0, row, col] = 255
+        frame[1, goal_row, goal_col] = 255
+        return frame
+
+    def _obs(self) -> dict[str, np.ndarray]:
+        proprio = np.zeros(self.proprio_dim, np.float32)
+        proprio[:2] = self.velocity
+        proprio[2:4] = self.position[: min(2, self.proprio_dim - 2)]
+        return {"image": np.concatenate(self.frames), "proprio": proprio}
+
+    def reset(self, *, seed: int | None = None, options: dict | None = None):
+        super().reset(seed=seed)
+        self.position = self.np_random.uniform(-1, 1, 2)
+        self.goal = self.np_random.uniform(-1, 1, 2)
+        self.velocity = np.zeros(2)
+        self.t = 0
+        self.frames = [self._frame()] * self.frame_stack
+        return self._obs(), {}
+
+    def step(self, action):
+        self.velocity = 0.2 * np.clip(action, -1, 1)
+        self.position = np.clip(self.position + self.velocity, -1, 1)
+        self.t += 1
+        self.frames = [*self.frames[1:], self._frame()]
+        reward = -float(np.linalg.norm(self.position - self.goal))
+        return self._obs(), reward, False, self.t >= self.episode_length, {}
+
+
+@pytest.fixture
+def tiny_env() -> TinyMultimodalEnv:
+    return TinyMultimodalEnv()
+
+
+# Small networks so that a gradient step costs milliseconds on CPU.
+TINY_POLICY_KWARGS = {
+    "net_arch": [32, 32],
+    "projection_hidden_dim": 32,
+    "features_extractor_kwargs": {"features_dim": 16, "latent_dim": 8, "vector_hidden_dim": 32, "fusion_hidden_dim": 32},
+}

@@ -1,0 +1,256 @@
+"""sb3_mib.SAC with MIBPolicy: gradient routing, targets, learning signal, ablations, errors."""
+
+from __future__ import annotations
+
+import copy
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import stable_baselines3
+import torch as th
+from conftest import TINY_POLICY_KWARGS, TinyMultimodalEnv
+from gymnasium import spaces
+
+from sb3_mib import SAC, MIBExtractor, MIBPolicy
+
+BATCH = 32
+
+
+def make_model(env: gym.Env | None = None, **kwargs) -> SAC:
+    kwargs.setdefault("policy_kwargs", copy.deepcopy(TINY_POLICY_KWARGS))
+    kwargs.setdefault("learning_starts", 100)
+    return SAC("MIBPolicy", env or TinyMultimodalEnv(), batch_size=BATCH, seed=0, **kwargs)
+
+
+def filled(model: SAC) -> SAC:
+    """Collect ``learning_starts`` random transitions without training."""
+    model.learn(model.learning_starts)
+    return model
+
+
+def snapshot(modules: dict[str, th.nn.Module | th.Tensor]) -> dict[str, list[th.Tensor]]:
+    return {
+        name: [module.detach().clone()] if isinstance(module, th.Tensor) else [p.detach().clone() for p in module.parameters()]
+        for name, module in modules.items()
+    }
+
+
+def changed(before: list[th.Tensor], module: th.nn.Module | th.Tensor) -> bool:
+    after = [module] if isinstance(module, th.Tensor) else list(module.parameters())
+    return any(not th.equal(a, b) for a, b in zip(before, after, strict=True))
+
+
+def parts(policy: MIBPolicy) -> dict[str, th.nn.Module | th.Tensor]:
+    encoder = policy.encoder
+    return {
+        "image_encoder": encoder.encoders["image"],
+        "proprio_encoder": encoder.encoders["proprio"],
+        "fusion": encoder.fusion,
+        "stochastic": encoder.stochastic,
+        "actor": th.nn.ModuleList([policy.actor.latent_pi, policy.actor.mu, policy.actor.log_std]),
+        "q_networks": th.nn.ModuleList(policy.critic.q_networks),
+        "prediction_head": policy.prediction_head,
+        "projection_head": policy.projection_head,
+        "score_weight": policy.score_weight,
+    }
+
+
+def step_with_only(model: SAC, active: str) -> set[str]:
+    """One train() step in which only the optimizer named `active` has a non-zero learning rate."""
+    optimizers = {"actor": model.actor.optimizer, "critic": model.critic.optimizer, "mib": model.mib_optimizer}
+    for name, optimizer in optimizers.items():
+        for group in optimizer.param_groups:
+            group["lr"] = 1e-3 if name == active else 0.0
+    model._update_learning_rate = lambda optimizers: None  # keep the learning rates set above
+    before = snapshot(parts(model.policy))
+    model.train(gradient_steps=1, batch_size=BATCH)
+    return {name: None for name, module in parts(model.policy).items() if changed(before[name], module)}.keys()
+
+
+@pytest.mark.parametrize(
+    "active, expected",
+    [
+        ("actor", {"actor"}),
+        ("critic", {"image_encoder", "proprio_encoder", "fusion", "q_networks"}),
+        (
+            "mib",
+            {"image_encoder", "proprio_encoder", "fusion", "stochastic", "prediction_head", "projection_head", "score_weight"},
+        ),
+    ],
+)
+def test_gradient_routing(active, expected):
+    model = filled(make_model())
+    assert set(step_with_only(model, active)) == expected
+
+
+def test_actor_gradient_never_reaches_the_encoder():
+    model = filled(make_model())
+    data = model.replay_buffer.sample(BATCH)
+    joint = model.policy.extract_features(data.observations, model.policy.encoder)
+    actions, log_prob = model.actor.action_log_prob_from_features(joint.detach())
+    (log_prob.mean() - model.policy.q_values(joint.detach(), actions).mean()).backward()
+    assert all(p.grad is None for p in model.policy.encoder.parameters())
+    assert all(p.grad is not None for p in model.actor.mu.parameters())
+
+
+def test_targets_move_only_by_ema_at_their_rates():
+    model = filled(make_model(tau=0.01, encoder_tau=0.05))
+    policy = model.policy
+    target_q_before = [p.clone() for q in policy.critic_target.q_networks for p in q.parameters()]
+    target_enc_before = [p.clone() for p in policy.target_encoder.parameters()]
+    target_proj_before = [p.clone() for p in policy.projection_head_target.parameters()]
+    model.train(gradient_steps=1, batch_size=BATCH)  # global step 0: targets update
+    for p in [*policy.critic_target.parameters(), *policy.projection_head_target.parameters()]:
+        assert not p.requires_grad and p.grad is None
+    online_q = [p for q in policy.critic.q_networks for p in q.parameters()]
+    for before, online, after in zip(
+        target_q_before, online_q, (p for q in policy.critic_target.q_networks for p in q.parameters()), strict=True
+    ):
+        assert th.allclose(after, 0.99 * before + 0.01 * online, atol=1e-6)
+    for before, online, after in zip(
+        target_enc_before, policy.encoder.parameters(), policy.target_encoder.parameters(), strict=True
+    ):
+        assert th.allclose(after, 0.95 * before + 0.05 * online, atol=1e-6)
+    for before, online, after in zip(
+        target_proj_before, policy.projection_head.parameters(), policy.projection_head_target.parameters(), strict=True
+    ):
+        assert th.allclose(after, 0.95 * before + 0.05 * online, atol=1e-6)
+    # Global step 1: no target update (every 2 gradient steps).
+    frozen = [p.clone() for p in policy.critic_target.parameters()]
+    model.train(gradient_steps=1, batch_size=BATCH)
+    assert all(th.equal(a, b) for a, b in zip(frozen, policy.critic_target.parameters(), strict=True))
+
+
+def test_actor_updates_every_second_gradient_step():
+    model = filled(make_model())
+    actor_before = [p.clone() for p in model.actor.mu.parameters()]
+    model.train(gradient_steps=1, batch_size=BATCH)  # step 0: actor update
+    assert any(not th.equal(a, b) for a, b in zip(actor_before, model.actor.mu.parameters(), strict=True))
+    actor_before = [p.clone() for p in model.actor.mu.parameters()]
+    model.train(gradient_steps=1, batch_size=BATCH)  # step 1: none
+    assert all(th.equal(a, b) for a, b in zip(actor_before, model.actor.mu.parameters(), strict=True))
+
+
+def test_mib_loss_falls_and_info_nce_accuracy_beats_chance():
+    th.set_num_threads(1)
+    model = filled(make_model(learning_starts=400, mib_learning_rate=1e-3))
+    history = []
+    for _ in range(25):
+        model.train(gradient_steps=10, batch_size=BATCH)
+        values = model.logger.name_to_value
+        history.append((values["train/mib_loss"], values["train/info_nce_accuracy"]))
+    first, last = np.mean(history[:3], axis=0), np.mean(history[-3:], axis=0)
+    assert last[0] < first[0] - 0.3, history
+    assert last[1] > 3.0 / BATCH, history  # chance is 1 / BATCH
+    assert {"train/kl", "train/info_nce", "train/critic_loss", "train/actor_loss", "train/ent_coef"} <= set(values)
+
+
+def test_non_kl_ablation_drops_only_the_kl_term():
+    model = filled(make_model(kl_coef=0.0))
+    model.train(gradient_steps=2, batch_size=BATCH)
+    values = model.logger.name_to_value
+    assert values["train/kl"] > 0
+    assert values["train/mib_loss"] == pytest.approx(values["train/info_nce"])
+
+
+def test_kl_coef_weights_the_kl_term():
+    model = filled(make_model(kl_coef=0.5))
+    model.train(gradient_steps=1, batch_size=BATCH)
+    values = model.logger.name_to_value
+    assert values["train/mib_loss"] == pytest.approx(values["train/info_nce"] + 0.5 * values["train/kl"], rel=1e-5)
+
+
+def test_non_loss_ablation_trains_encoders_by_the_critic_only():
+    model = filled(make_model(mib_loss=False))
+    before = snapshot(parts(model.policy))
+    model.train(gradient_steps=4, batch_size=BATCH)
+    moved = {name for name, module in parts(model.policy).items() if changed(before[name], module)}
+    assert moved == {"image_encoder", "proprio_encoder", "fusion", "q_networks", "actor"}
+    assert "train/info_nce" not in model.logger.name_to_value
+
+
+@pytest.mark.parametrize("keys, dropped", [({"image_keys": ()}, "image"), ({"vector_keys": ()}, "proprio")])
+def test_single_modality_ablations_ignore_the_other_sensor(keys, dropped):
+    policy_kwargs = copy.deepcopy(TINY_POLICY_KWARGS)
+    policy_kwargs.update(keys)
+    model = filled(make_model(policy_kwargs=policy_kwargs))
+    assert dropped not in model.policy.encoder.encoders
+    obs = model.replay_buffer.sample(4).observations
+    other = dict(obs)
+    other[dropped] = obs[dropped] + 1  # a different sensor reading must not change j_t
+    encode = lambda o: model.policy.extract_features(o, model.policy.encoder)  # noqa: E731
+    assert th.equal(encode(obs), encode(other))
+    model.train(gradient_steps=2, batch_size=BATCH)
+
+
+def test_third_sensor_needs_no_new_code():
+    class WithTouch(gym.ObservationWrapper):
+        def __init__(self, env):
+            super().__init__(env)
+            self.observation_space = spaces.Dict({**env.observation_space.spaces, "touch": spaces.Box(0, 1, (3,), np.float32)})
+
+        def observation(self, obs):
+            return {**obs, "touch": np.abs(obs["proprio"][:3]).astype(np.float32)}
+
+    policy_kwargs = copy.deepcopy(TINY_POLICY_KWARGS)
+    policy_kwargs["vector_keys"] = ("proprio", "touch")
+    model = make_model(WithTouch(TinyMultimodalEnv()), policy_kwargs=policy_kwargs, learning_starts=40)
+    model.learn(60)
+    assert set(model.policy.encoder.encoders) == {"image", "proprio", "touch"}
+
+
+def test_multi_input_policy_behaves_as_sb3_sac():
+    kwargs = dict(
+        learning_rate=1e-3, buffer_size=1000, learning_starts=50, batch_size=16, tau=0.01, ent_coef="auto_0.1",
+        target_update_interval=2, seed=3,
+        policy_kwargs={"net_arch": [16], "features_extractor_class": MIBExtractor,
+                       "features_extractor_kwargs": TINY_POLICY_KWARGS["features_extractor_kwargs"]},
+    )  # fmt: skip
+    ours = SAC("MultiInputPolicy", TinyMultimodalEnv(), **copy.deepcopy(kwargs)).learn(80)
+    stock = stable_baselines3.SAC("MultiInputPolicy", TinyMultimodalEnv(), **copy.deepcopy(kwargs)).learn(80)
+    assert ours.mib_optimizer is None
+    for a, b in zip(ours.policy.state_dict().values(), stock.policy.state_dict().values(), strict=True):
+        assert th.equal(a, b)
+
+
+def test_stock_sb3_sac_warns_that_mib_is_not_trained():
+    with pytest.warns(UserWarning, match="MIB objective .* is NOT trained"):
+        stable_baselines3.SAC(MIBPolicy, TinyMultimodalEnv(), policy_kwargs=copy.deepcopy(TINY_POLICY_KWARGS))
+
+
+class _SpaceEnv(TinyMultimodalEnv):
+    def __init__(self, observation_space: spaces.Space, action_space: spaces.Space | None = None):
+        super().__init__()
+        self.observation_space = observation_space
+        if action_space is not None:
+            self.action_space = action_space
+
+
+IMAGE = spaces.Box(0, 255, (9, 16, 16), np.uint8)
+PROPRIO = spaces.Box(-np.inf, np.inf, (4,), np.float32)
+
+
+@pytest.mark.parametrize(
+    "observation_space, message",
+    [
+        (spaces.Dict({"proprio": PROPRIO}), "no key 'image'"),
+        (spaces.Dict({"image": IMAGE}), "no key 'proprio'"),
+        (spaces.Dict({"image": spaces.Box(0, 255, (16, 16, 9), np.uint8), "proprio": PROPRIO}), "channel-last"),
+        (spaces.Dict({"image": spaces.Box(0, 1, (9, 16, 16), np.float32), "proprio": PROPRIO}), "must be uint8"),
+        (spaces.Dict({"image": IMAGE, "proprio": spaces.Dict({"joints": PROPRIO})}), "nested Dict"),
+    ],
+)
+def test_bad_observation_spaces_get_clear_errors(observation_space, message):
+    with pytest.raises(ValueError, match=message):
+        MIBExtractor(observation_space)
+
+
+def test_bad_arguments_get_clear_errors():
+    with pytest.raises(ValueError, match="kl_coef"):
+        make_model(kl_coef=-1.0)
+    with pytest.raises(ValueError, match="Dict observation space"):
+        SAC("MIBPolicy", gym.make("Pendulum-v1"))
+    discrete = _SpaceEnv(spaces.Dict({"image": IMAGE, "proprio": PROPRIO}), spaces.Discrete(3))
+    with pytest.raises(AssertionError, match="only supports"):
+        SAC("MIBPolicy", discrete)
