@@ -168,7 +168,12 @@ class FrameStackReplayBuffer(DictReplayBuffer):
     - ``frames[key]``: ``(F, n_envs, c, H, W)`` uint8, a circular store of frames per env, written in order;
     - ``stack_starts[key]``: ``(buffer_size, n_envs)`` int64, the absolute index (frames written so far, never
       wrapped) of the oldest frame of the transition's ``obs`` stack. ``obs`` is frames ``[s, s + k)`` and
-      ``next_obs`` is ``[s + 1, s + k + 1)``.
+      ``next_obs`` is ``[s + 1, s + k + 1)``;
+    - ``observations`` / ``next_observations``: the non-image keys only, ``(buffer_size, n_envs, *shape)`` as in
+      ``DictReplayBuffer``; ``actions``, ``rewards``, ``dones``, ``timeouts`` as there too.
+
+    Every stored transition comes back bit-exact: ``obs`` reuses frames only after checking that it equals the
+    previous ``next_obs``, and ``next_obs`` reuses ``obs``'s frames only after the layout check below.
 
     Each ``add`` writes one frame (the newest of ``next_obs``), plus the ``k`` frames of ``obs`` when it starts
     a new episode (after a ``done``, or whenever ``obs`` does not equal the previous ``next_obs``, e.g. after
