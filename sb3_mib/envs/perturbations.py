@@ -1,0 +1,64 @@
+"""Zero-shot perturbations (SPEC section 2): proprioceptive white noise and the background mask.
+
+Natural video backgrounds are applied inside :class:`sb3_mib.envs.egocentric.EgocentricEnv` (per
+frame, before stacking, because they need the segmentation render of the same camera); the mask they
+use is :func:`background_mask`. The video sources themselves live in ``sb3_mib.envs.videos``.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+
+# mujoco.mjtObj.mjOBJ_GEOM; a constant here so that this module needs no mujoco import.
+_MJOBJ_GEOM = 5
+
+
+class ProprioNoise(gym.ObservationWrapper):
+    """Add Gaussian white noise N(0, std^2) to ``obs["proprio"]`` at every step (and at reset).
+
+    The noise generator is reseeded from ``reset(seed=s)`` (so a seed fixes the noise too); without a
+    seed passed to reset it continues its stream, started from ``seed``.
+
+    :param env: an env with a Dict observation that has a float ``"proprio"`` entry.
+    :param std: standard deviation of the noise, >= 0, in the proprioception's own units.
+    :param seed: seed of the noise generator until ``reset(seed=...)`` sets a new one.
+    """
+
+    def __init__(self, env: gym.Env, std: float, seed: int | None = None):
+        super().__init__(env)
+        if not np.isfinite(std) or std < 0:
+            raise ValueError(f"proprio noise std must be a finite number >= 0, got {std!r}; pass e.g. std=0.1")
+        space = env.observation_space
+        if not isinstance(space, gym.spaces.Dict) or "proprio" not in space.spaces:
+            raise ValueError(f"ProprioNoise needs a Dict observation space with a 'proprio' key, got {space}")
+        self.std = float(std)
+        self._rng = np.random.default_rng(seed)
+
+    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None) -> tuple[Any, dict[str, Any]]:
+        """Reset the env; a ``seed`` also reseeds the noise (from an independent stream of it)."""
+        if seed is not None:
+            # A distinct stream from the env's own use of the same seed.
+            self._rng = np.random.default_rng([seed, 0x5EED])
+        return super().reset(seed=seed, options=options)
+
+    def observation(self, observation: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+        """Return the observation with noisy proprioception (the input dict is not modified)."""
+        proprio = observation["proprio"]
+        noisy = proprio + self._rng.standard_normal(proprio.shape, dtype=np.float32) * np.float32(self.std)
+        return {**observation, "proprio": noisy.astype(proprio.dtype, copy=False)}
+
+
+def background_mask(segmentation: np.ndarray, floor_geom_ids: np.ndarray | list[int]) -> np.ndarray:
+    """Return the exact background (sky and floor) mask of an image from its segmentation render.
+
+    :param segmentation: dm_control's ``render(segmentation=True)`` output, int (H, W, 2) of
+        (object id, object type); the skybox/empty background is (-1, -1).
+    :param floor_geom_ids: geom ids of the floor.
+    :return: bool (H, W), True where the pixel shows sky or floor.
+    """
+    obj_id, obj_type = segmentation[..., 0], segmentation[..., 1]
+    floor = (obj_type == _MJOBJ_GEOM) & np.isin(obj_id, floor_geom_ids)
+    return (obj_id == -1) | floor

@@ -1,0 +1,135 @@
+"""Offscreen rendering: choosing a working ``MUJOCO_GL`` backend and the two render qualities.
+
+MuJoCo and dm_control read ``MUJOCO_GL`` once, when they are first imported, so
+:func:`ensure_gl_backend` must run before that import. Every env module of this package calls it at
+the top. A value the user set is respected as is; otherwise EGL, OSMesa and GLFW are tried in that
+order, each by creating a tiny GL context in a subprocess (a failed backend can crash or poison the
+process that tries it), and the first that works is written to ``os.environ`` so that subprocess
+workers (``SubprocVecEnv``) inherit it without testing again.
+
+Render qualities of the egocentric camera (``render_quality=``):
+
+- ``"paper"``: dm_control's defaults, as used by the paper and CoRAL: shadows, floor reflections,
+  the gradient skybox and 4x multisample anti-aliasing.
+- ``"fast"``: shadows, reflections and the skybox switched off through the camera's scene flags and
+  multisampling off (``model.vis.quality.offsamples = 0``). What changes in the image: no shadows
+  under the robot and hurdles, no mirror image of the robot in the floor, a flat black sky instead
+  of the blue gradient, and aliased (jagged) edges. Geometry, colours, lighting and the camera are
+  unchanged, so the segmentation mask and everything that depends on it are identical.
+  Measured with ``benchmarks/env_throughput.py`` (llvmpipe, 2 cores): see the README figures.
+"""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+from collections.abc import Callable
+from typing import Any
+
+RENDER_QUALITIES = ("paper", "fast")
+
+# Tried in this order when the user did not set MUJOCO_GL: EGL is the headless default (Mesa's
+# llvmpipe on CPU machines), OSMesa the older software path, GLFW needs a display.
+_CANDIDATES = ("egl", "osmesa", "glfw")
+
+_PROBE = "import mujoco; ctx = mujoco.GLContext(16, 16); ctx.make_current(); ctx.free()"
+
+_chosen: str | None = None
+
+
+class GLBackendError(RuntimeError):
+    """Raised when no OpenGL backend can create an offscreen context."""
+
+
+def _probe(backend: str, timeout: float = 60.0) -> tuple[bool, str]:
+    """Try to create a 16x16 GL context with ``backend`` in a fresh interpreter.
+
+    :param backend: a ``MUJOCO_GL`` value.
+    :param timeout: seconds before the attempt counts as failed.
+    :return: whether it worked, and the tail of its error output.
+    """
+    env = dict(os.environ, MUJOCO_GL=backend)
+    if backend in ("egl", "osmesa"):
+        env["PYOPENGL_PLATFORM"] = backend
+    try:
+        res = subprocess.run([sys.executable, "-c", _PROBE], env=env, capture_output=True, text=True, timeout=timeout)
+    except (OSError, subprocess.TimeoutExpired) as exc:
+        return False, str(exc)
+    return res.returncode == 0, res.stderr.strip()[-300:]
+
+
+def ensure_gl_backend() -> str:
+    """Pick a working ``MUJOCO_GL`` before mujoco or dm_control is imported, and return it.
+
+    A ``MUJOCO_GL`` set by the user is kept without testing. If dm_control's renderer was already
+    imported, whatever it chose is kept (changing the variable then has no effect).
+
+    :return: the backend in use (``"egl"``, ``"osmesa"``, ``"glfw"``, or the user's value).
+    :raises GLBackendError: when no candidate can create a GL context; the message names the fix.
+    """
+    global _chosen
+    if _chosen is not None:
+        return _chosen
+    user = os.environ.get("MUJOCO_GL")
+    if user:
+        _chosen = user
+        return user
+    if "dm_control._render" in sys.modules:
+        # Too late to choose: dm_control bound its GL platform when it was imported.
+        _chosen = str(getattr(sys.modules["dm_control._render"], "BACKEND", None) or "")
+        return _chosen
+    _chosen = select_backend()
+    return _chosen
+
+
+def select_backend(probe: Callable[[str], tuple[bool, str]] = _probe, candidates: tuple[str, ...] = _CANDIDATES) -> str:
+    """Return the first backend of ``candidates`` that ``probe`` accepts and export it as ``MUJOCO_GL``.
+
+    :param probe: tests one backend, returning (works, error text).
+    :param candidates: ``MUJOCO_GL`` values in order of preference.
+    :raises GLBackendError: when none works; the message names the fix.
+    """
+    errors = []
+    for backend in candidates:
+        ok, err = probe(backend)
+        if ok:
+            os.environ["MUJOCO_GL"] = backend
+            if backend in ("egl", "osmesa"):
+                os.environ.setdefault("PYOPENGL_PLATFORM", backend)
+            return backend
+        errors.append(f"  {backend}: {err.splitlines()[-1] if err else 'failed'}")
+    raise GLBackendError(
+        f"No OpenGL backend can render offscreen for MuJoCo (tried MUJOCO_GL={', '.join(candidates)}):\n"
+        + "\n".join(errors)
+        + "\nFix: install Mesa's EGL (`apt-get install libegl1 libgl1-mesa-dri`, software rendering works without a GPU)"
+        " or OSMesa (`apt-get install libosmesa6`), or set MUJOCO_GL=egl|osmesa|glfw to a backend that works here."
+    )
+
+
+def apply_render_quality(camera: Any, quality: str) -> None:
+    """Configure a dm_control ``Camera``'s scene for ``quality``.
+
+    Multisampling is a property of the offscreen buffer, so ``"fast"`` also needs
+    :func:`disable_multisampling` on the physics before its first render.
+
+    :param camera: a ``dm_control.mujoco.engine.Camera``.
+    :param quality: ``"paper"`` (dm_control defaults, left untouched) or ``"fast"``.
+    """
+    import mujoco
+
+    if quality == "fast":
+        flags = camera.scene.flags
+        flags[mujoco.mjtRndFlag.mjRND_SHADOW] = 0
+        flags[mujoco.mjtRndFlag.mjRND_REFLECTION] = 0
+        flags[mujoco.mjtRndFlag.mjRND_SKYBOX] = 0
+
+
+def disable_multisampling(physics: Any) -> None:
+    """Turn off multisample anti-aliasing of ``physics``'s offscreen buffer.
+
+    Must be called before the physics' GL context exists (i.e. before its first render).
+
+    :param physics: a dm_control ``Physics``.
+    """
+    physics.model.vis.quality.offsamples = 0
