@@ -1,0 +1,159 @@
+"""Gradient steps per second of MIB SAC against its ablation and stock SB3 SAC, side by side in one run.
+
+Variants, all at the paper's batch (128) and observation (9x84x84 uint8 image + 20-d proprio, 6-d action):
+  (a) sb3_mib.SAC("MIBPolicy")                      the full MIB update
+  (b) sb3_mib.SAC("MIBPolicy", mib_loss=False)      the Non-Loss ablation: the same SAC, no MIB objective
+  (c) stable_baselines3.SAC("MultiInputPolicy")     stock SB3, NatureCNN extractors
+  (d) stable_baselines3.SAC(..., features_extractor_class=MIBExtractor)   stock SB3 on the same encoder
+Targets (issue 3): (a)/(b) <= 1.3 and (a) at least 1.25x faster than (d).
+
+    python benchmarks/update_throughput.py            # CPU: 5 rounds x 5 timed steps per variant
+    python benchmarks/update_throughput.py --steps 200 --device cuda
+
+Every variant uses SB3's DictReplayBuffer filled with the same random transitions, so the numbers compare
+updates, not buffers. Results go to benchmarks/results/update_throughput.json.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+import time
+from pathlib import Path
+
+import gymnasium as gym
+import numpy as np
+import stable_baselines3
+import torch as th
+from gymnasium import spaces
+from stable_baselines3.common.buffers import DictReplayBuffer
+from stable_baselines3.common.logger import configure
+
+from sb3_mib import SAC, MIBExtractor
+
+
+class PaperShapedEnv(gym.Env):
+    """Spaces of Hurdle Walker (9x84x84 image, 20-d proprio, 6-d action) without any physics: updates only."""
+
+    def __init__(self, image_size: int = 84):
+        self.observation_space = spaces.Dict(
+            {
+                "image": spaces.Box(0, 255, (9, image_size, image_size), np.uint8),
+                "proprio": spaces.Box(-np.inf, np.inf, (20,), np.float32),
+            }
+        )
+        self.action_space = spaces.Box(-1, 1, (6,), np.float32)
+
+    def reset(self, *, seed=None, options=None):
+        super().reset(seed=seed)
+        return self.observation_space.sample(), {}
+
+    def step(self, action):
+        return self.observation_space.sample(), 0.0, False, False, {}
+
+
+def build(variant: str, env: gym.Env, batch_size: int, device: str):
+    common = dict(buffer_size=2_000, batch_size=batch_size, learning_starts=0, device=device, seed=0)
+    if variant == "a_mib":
+        return SAC("MIBPolicy", env, replay_buffer_class=DictReplayBuffer, **common)
+    if variant == "b_mib_no_loss":
+        return SAC("MIBPolicy", env, mib_loss=False, replay_buffer_class=DictReplayBuffer, **common)
+    if variant == "c_sb3_default":
+        return stable_baselines3.SAC("MultiInputPolicy", env, **common)
+    if variant == "d_sb3_mib_extractor":
+        policy_kwargs = {"features_extractor_class": MIBExtractor, "net_arch": [1024, 1024]}
+        return stable_baselines3.SAC("MultiInputPolicy", env, policy_kwargs=policy_kwargs, **common)
+    raise ValueError(variant)
+
+
+def fill(model, env: PaperShapedEnv, n: int, rng: np.random.Generator) -> None:
+    image_shape, proprio_dim = env.observation_space["image"].shape, env.observation_space["proprio"].shape[0]
+    for _ in range(n):
+        obs = {
+            "image": rng.integers(0, 256, (1, *image_shape), np.uint8),
+            "proprio": rng.standard_normal((1, proprio_dim), np.float32),
+        }
+        nxt = {
+            "image": rng.integers(0, 256, (1, *image_shape), np.uint8),
+            "proprio": rng.standard_normal((1, proprio_dim), np.float32),
+        }
+        model.replay_buffer.add(obs, nxt, rng.uniform(-1, 1, (1, 6)).astype(np.float32), np.zeros(1), np.zeros(1), [{}])
+
+
+def time_updates(model, steps: int, batch_size: int) -> float:
+    """Gradient steps per second of one ``train(steps)`` call."""
+    if model.device.type == "cuda":
+        th.cuda.synchronize()
+    start = time.perf_counter()
+    model.train(gradient_steps=steps, batch_size=batch_size)
+    if model.device.type == "cuda":
+        th.cuda.synchronize()
+    return steps / (time.perf_counter() - start)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--steps", type=int, default=5, help="timed gradient steps per variant and round")
+    parser.add_argument("--rounds", type=int, default=5, help="rounds; variants alternate within a round, the median is kept")
+    parser.add_argument("--warmup", type=int, default=2)
+    parser.add_argument("--batch-size", type=int, default=128)
+    parser.add_argument("--device", default="auto")
+    parser.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: torch's choice)")
+    parser.add_argument("--output", type=Path, default=Path(__file__).parent / "results" / "update_throughput.json")
+    args = parser.parse_args()
+    if args.threads:
+        th.set_num_threads(args.threads)
+    device = "cuda" if args.device == "auto" and th.cuda.is_available() else ("cpu" if args.device == "auto" else args.device)
+
+    env, rng = PaperShapedEnv(), np.random.default_rng(0)
+    models = {}
+    for variant in ("a_mib", "b_mib_no_loss", "c_sb3_default", "d_sb3_mib_extractor"):
+        models[variant] = build(variant, env, args.batch_size, device)
+        models[variant].set_logger(configure(folder=None, format_strings=[]))
+        fill(models[variant], env, 4 * args.batch_size, rng)
+        models[variant].train(gradient_steps=args.warmup, batch_size=args.batch_size)
+    # Alternating the variants within each round spreads any load from other processes over all of them.
+    samples: dict[str, list[float]] = {variant: [] for variant in models}
+    for _ in range(args.rounds):
+        for variant, model in models.items():
+            samples[variant].append(time_updates(model, args.steps, args.batch_size))
+    results = {variant: float(np.median(values)) for variant, values in samples.items()}
+    for variant, value in results.items():
+        print(f"{variant:22s} {value:8.2f} gradient steps/s  (median of {args.rounds} rounds of {args.steps} steps)")
+
+    ratios = {
+        "a_over_b_time": results["b_mib_no_loss"] / results["a_mib"],
+        "a_speedup_over_d": results["a_mib"] / results["d_sb3_mib_extractor"],
+        "a_speedup_over_c": results["a_mib"] / results["c_sb3_default"],
+    }
+    targets = {
+        "a_over_b_time <= 1.3": ratios["a_over_b_time"] <= 1.3,
+        "a_speedup_over_d >= 1.25": ratios["a_speedup_over_d"] >= 1.25,
+    }
+    measured = {"a_over_b_time <= 1.3": ratios["a_over_b_time"], "a_speedup_over_d >= 1.25": ratios["a_speedup_over_d"]}
+    for name, met in targets.items():
+        print(f"target {name:26s} measured {measured[name]:.3f}: {'met' if met else 'MISSED'}")
+    print(f"speed (a)/(c) = {ratios['a_speedup_over_c']:.3f}")
+    report = {
+        "benchmark": "update_throughput",
+        "device": device
+        if device != "cpu"
+        else f"cpu ({platform.processor() or platform.machine()}, {th.get_num_threads()} threads)",
+        "batch_size": args.batch_size,
+        "timed_steps": args.steps,
+        "rounds": args.rounds,
+        "samples": samples,
+        "steps_per_second": results,
+        "ratios": ratios,
+        "targets_met": targets,
+        "torch": th.__version__,
+        "stable_baselines3": stable_baselines3.__version__,
+    }
+    args.output.parent.mkdir(parents=True, exist_ok=True)
+    args.output.write_text(json.dumps(report, indent=2))
+    print(f"wrote {args.output}")
+
+
+if __name__ == "__main__":
+    main()
