@@ -18,8 +18,17 @@ class TinyMultimodalEnv(gym.Env):
 
     metadata = {"render_modes": []}
 
-    def __init__(self, size: int = 16, frame_stack: int = 3, proprio_dim: int = 4, episode_length: int = 20):
-        self.size, self.frame_stack, self.episode_length = size, frame_stack, episode_length
+    def __init__(
+        self,
+        size: int = 16,
+        frame_stack: int = 3,
+        proprio_dim: int = 4,
+        episode_length: int = 20,
+        expose_frame_stack: bool = True,
+    ):
+        self.size, self.n_frames, self.episode_length = size, frame_stack, episode_length
+        if expose_frame_stack:  # the attribute through which sb3-mib envs state their stacking
+            self.frame_stack = frame_stack
         self.observation_space = spaces.Dict(
             {
                 "image": spaces.Box(0, 255, (3 * frame_stack, size, size), np.uint8),
@@ -49,7 +58,7 @@ class TinyMultimodalEnv(gym.Env):
         self.goal = self.np_random.uniform(-1, 1, 2)
         self.velocity = np.zeros(2)
         self.t = 0
-        self.frames = [self._frame()] * self.frame_stack
+        self.frames = [self._frame()] * self.n_frames
         return self._obs(), {}
 
     def step(self, action):

@@ -254,3 +254,16 @@ def test_bad_arguments_get_clear_errors():
     discrete = _SpaceEnv(spaces.Dict({"image": IMAGE, "proprio": PROPRIO}), spaces.Discrete(3))
     with pytest.raises(AssertionError, match="only supports"):
         SAC("MIBPolicy", discrete)
+
+
+def test_frame_stacked_envs_get_the_frame_once_buffer_by_default():
+    from stable_baselines3.common.buffers import DictReplayBuffer
+
+    from sb3_mib.buffers import FrameStackReplayBuffer
+
+    model = make_model()
+    assert isinstance(model.replay_buffer, FrameStackReplayBuffer)
+    assert model.replay_buffer_kwargs["frame_stack"] == 3
+    assert type(make_model(replay_buffer_class=DictReplayBuffer).replay_buffer) is DictReplayBuffer
+    # Without the env's stacking contract, SB3's choice stands.
+    assert type(make_model(TinyMultimodalEnv(expose_frame_stack=False)).replay_buffer) is DictReplayBuffer
