@@ -1,11 +1,15 @@
 """Agent steps per second of every task: the Gymnasium env vs a raw dm_control loop vs SubprocVecEnv.
 
-For each task and render quality (``paper``, ``fast``) this measures, in one run:
+For each task and render quality (``paper``, ``fast``) this measures, in one run (the first three
+interleaved step by step on identical trajectories, so that other load on the machine hits them alike):
 
 - ``env``: ``gym.make(id, render_quality=q)`` stepped with random actions (one agent step = the
   action repeat's control steps + one egocentric render);
-- ``raw``: the same dm_env (same model, hurdles, action repeat) stepped directly and rendered with
-  ``physics.render(H, W, camera_id=...)``, i.e. the same physics steps and renders with no wrapper;
+- ``raw``: the same dm_env (same model, hurdles, action repeat) stepped directly and rendered by one
+  persistent ``dm_control.mujoco.engine.Camera`` with the same scene flags: the same physics steps and
+  renders with no wrapper (the baseline of the ``env/raw`` ratio);
+- ``raw_render``: the same loop rendering with ``physics.render(H, W, camera_id=...)`` each step, the
+  usual dm_control idiom, which builds a new ``Camera`` (and ``MjvScene``) per call;
 - ``subproc``: SB3's ``SubprocVecEnv`` with 2 workers (agent steps of both workers per second).
 
 It prints ``env/raw`` (the wrapper's cost; target >= 0.9) and ``subproc/env`` and writes everything to
@@ -35,54 +39,99 @@ DEFAULT_TASKS = ("HurdleWalkerWalk-v0", "HurdleWalkerRun-v0", "HurdleCheetahRun-
 FAST_FLAGS = {"shadow": False, "reflection": False, "skybox": False}
 
 
-def bench_env(env_id: str, quality: str, steps: int, image_size: int, seed: int = 0) -> float:
-    """Agent steps per second of the Gymnasium env (reset excluded, episode ends included)."""
+def make_actions(env_id: str, steps: int, seed: int = 0) -> np.ndarray:
+    """The random actions every variant replays, so that all of them see the same trajectory.
+
+    Rendering cost on a software rasteriser depends on what is in view, so the variants must not only
+    do the same number of renders but render the same scenes.
+    """
+    spec = TASKS[TASK_IDS[env_id]]
+    n_act = {"walker": 6, "cheetah": 6, "ant": 8}[spec.domain]
+    return np.random.default_rng(seed).uniform(-1, 1, size=(steps, n_act)).astype(np.float32)
+
+
+class RawLoop:
+    """A plain dm_control loop doing the env's physics steps and renders, with no wrapper.
+
+    :param env_id: the registered id whose dm_env is built (same model, hurdles, action repeat).
+    :param quality: ``"paper"`` or ``"fast"`` (same scene flags and multisampling as the env).
+    :param image_size: render size.
+    :param persistent_camera: render with one ``Camera`` (as the env does) rather than ``physics.render``.
+    :param seed: seeds the dm_env as ``EgocentricEnv.reset(seed=seed)`` does.
+    """
+
+    def __init__(self, env_id: str, quality: str, image_size: int, persistent_camera: bool = True, seed: int = 0):
+        from dm_control.mujoco import engine
+        from dm_control.mujoco.wrapper import MjvOption
+
+        self.spec = spec = TASKS[TASK_IDS[env_id]]
+        self.dm_env = spec.builder(spec.hurdles)
+        self.physics = physics = self.dm_env.physics
+        if quality == "fast":
+            physics.model.vis.quality.offsamples = 0  # before the first render creates the GL context
+        self.overrides = FAST_FLAGS if quality == "fast" else None
+        self.option = MjvOption()
+        for group in spec.geom_groups_on:
+            self.option.geomgroup[group] = 1
+        self.size = image_size
+        self.camera = (
+            engine.Camera(physics, height=image_size, width=image_size, camera_id=spec.camera) if persistent_camera else None
+        )
+        # Seed the dm_env as Shimmy's np_random setter does.
+        if hasattr(self.dm_env, "_random_state"):
+            self.dm_env._random_state = np.random.RandomState(seed)
+        else:
+            self.dm_env.task._random = np.random.RandomState(seed)
+        self.dm_env.reset()
+        self.render()
+
+    def render(self) -> np.ndarray:
+        if self.camera is not None:
+            return self.camera.render(scene_option=self.option, render_flag_overrides=self.overrides)
+        return self.physics.render(
+            self.size, self.size, camera_id=self.spec.camera, scene_option=self.option, render_flag_overrides=self.overrides
+        )
+
+    def step(self, action: np.ndarray) -> None:
+        for _ in range(self.spec.action_repeat):
+            timestep = self.dm_env.step(action)
+            if timestep.last():
+                break
+        self.render()
+        if timestep.last():
+            self.dm_env.reset()
+
+    def close(self) -> None:
+        self.dm_env.close()
+
+
+def bench_paired(env_id: str, quality: str, steps: int, image_size: int, seed: int = 0) -> dict[str, float]:
+    """Agent steps per second of the env, the raw loop and the ``physics.render`` loop, interleaved step by step.
+
+    The three replay the same actions from the same seed (identical trajectories, hence identical scenes
+    to render) and take turns at every step, so load from other processes hits all three alike.
+    """
     env = gym.make(env_id, render_quality=quality, image_size=image_size)
     env.reset(seed=seed)
-    env.action_space.seed(seed)
-    actions = [env.action_space.sample() for _ in range(steps)]
-    start = time.perf_counter()
-    for action in actions:
+    raw = RawLoop(env_id, quality, image_size, persistent_camera=True, seed=seed)
+    raw_render = RawLoop(env_id, quality, image_size, persistent_camera=False, seed=seed)
+    clock = time.perf_counter
+    t_env = t_raw = t_render = 0.0
+    for action in make_actions(env_id, steps, seed):
+        t0 = clock()
         _, _, terminated, truncated, _ = env.step(action)
         if terminated or truncated:
             env.reset()
-    elapsed = time.perf_counter() - start
-    env.close()
-    return steps / elapsed
-
-
-def bench_raw(env_id: str, quality: str, steps: int, image_size: int, seed: int = 0) -> float:
-    """Agent steps per second of a plain dm_control loop doing the same physics steps and renders."""
-    spec = TASKS[TASK_IDS[env_id]]
-    dm_env = spec.builder(spec.hurdles)
-    physics = dm_env.physics
-    if quality == "fast":
-        physics.model.vis.quality.offsamples = 0  # before the first render creates the GL context
-    overrides = FAST_FLAGS if quality == "fast" else None
-    option = None
-    if spec.geom_groups_on:
-        from dm_control.mujoco.wrapper import MjvOption
-
-        option = MjvOption()
-        for group in spec.geom_groups_on:
-            option.geomgroup[group] = 1
-    rng = np.random.default_rng(seed)
-    act_spec = dm_env.action_spec()
-    actions = rng.uniform(act_spec.minimum, act_spec.maximum, size=(steps, *act_spec.shape)).astype(np.float32)
-    dm_env.reset()
-    physics.render(image_size, image_size, camera_id=spec.camera, scene_option=option, render_flag_overrides=overrides)
-    start = time.perf_counter()
-    for action in actions:
-        for _ in range(spec.action_repeat):
-            timestep = dm_env.step(action)
-            if timestep.last():
-                break
-        physics.render(image_size, image_size, camera_id=spec.camera, scene_option=option, render_flag_overrides=overrides)
-        if timestep.last():
-            dm_env.reset()
-    elapsed = time.perf_counter() - start
-    dm_env.close()
-    return steps / elapsed
+        t1 = clock()
+        raw.step(action)
+        t2 = clock()
+        raw_render.step(action)
+        t3 = clock()
+        t_env, t_raw, t_render = t_env + t1 - t0, t_raw + t2 - t1, t_render + t3 - t2
+    assert np.array_equal(env.unwrapped.physics.data.qpos, raw.physics.data.qpos), "the loops diverged"
+    for closable in (env, raw, raw_render):
+        closable.close()
+    return {"env_sps": steps / t_env, "raw_sps": steps / t_raw, "raw_render_sps": steps / t_render}
 
 
 def bench_subproc(env_id: str, quality: str, steps: int, image_size: int, n_envs: int = 2, seed: int = 0) -> float:
@@ -117,7 +166,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     :return: the results written to JSON.
     """
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--steps", type=int, default=60, help="agent steps per measurement (default: 60)")
+    parser.add_argument("--steps", type=int, default=100, help="agent steps per measurement (default: 100)")
     parser.add_argument("--image-size", type=int, default=84)
     parser.add_argument("--tasks", nargs="+", default=list(DEFAULT_TASKS), help="env ids without the sb3_mib/ namespace")
     parser.add_argument("--qualities", nargs="+", default=["paper", "fast"], choices=["paper", "fast"])
@@ -132,27 +181,30 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         "machine": {"cpus": os.cpu_count(), "platform": platform.platform(), "MUJOCO_GL": os.environ.get("MUJOCO_GL")},
         "tasks": {},
     }
-    header = f"{'task':<22} {'quality':<6} {'raw':>8} {'env':>8} {'env/raw':>8} {'subproc2':>9} {'sub/env':>8}"
+    header = (
+        f"{'task':<22} {'quality':<6} {'raw_render':>10} {'raw':>8} {'env':>8} {'env/raw':>8} {'subproc2':>9} {'sub/env':>8}"
+    )
     print(header)
     print("-" * len(header))
     for name in args.tasks:
         env_id = f"sb3_mib/{name}"
         for quality in args.qualities:
-            # Raw first, then env, then raw again: the mean of the two raw runs evens out slow drifts.
-            raw_a = bench_raw(env_id, quality, args.steps, args.image_size)
-            env_sps = bench_env(env_id, quality, args.steps, args.image_size)
-            raw_b = bench_raw(env_id, quality, args.steps, args.image_size)
-            raw = (raw_a + raw_b) / 2
+            paired = bench_paired(env_id, quality, args.steps, args.image_size)
+            raw, env_sps, raw_render = paired["raw_sps"], paired["env_sps"], paired["raw_render_sps"]
             sub = None if args.no_subproc else bench_subproc(env_id, quality, args.steps, args.image_size)
-            row = {"raw_sps": raw, "env_sps": env_sps, "env_over_raw": env_sps / raw, "subproc2_sps": sub}
+            row = {
+                "raw_render_sps": raw_render,
+                "raw_sps": raw,
+                "env_sps": env_sps,
+                "env_over_raw": env_sps / raw,
+                "subproc2_sps": sub,
+            }
             row["subproc_over_env"] = None if sub is None else sub / env_sps
             results["tasks"].setdefault(name, {})[quality] = row
             sub_txt = "-" if sub is None else f"{sub:9.1f}"
             ratio_txt = "-" if sub is None else f"{sub / env_sps:8.2f}"
-            print(
-                f"{name:<22} {quality:<6} {raw:8.1f} {env_sps:8.1f} {env_sps / raw:8.2f} {sub_txt:>9} {ratio_txt:>8}",
-                flush=True,
-            )
+            speeds = f"{raw_render:10.1f} {raw:8.1f} {env_sps:8.1f} {env_sps / raw:8.2f}"
+            print(f"{name:<22} {quality:<6} {speeds} {sub_txt:>9} {ratio_txt:>8}", flush=True)
     for name, rows in results["tasks"].items():
         if "paper" in rows and "fast" in rows:
             rows["fast_over_paper_env"] = rows["fast"]["env_sps"] / rows["paper"]["env_sps"]

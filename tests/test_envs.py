@@ -419,11 +419,21 @@ def test_background_replaces_only_sky_and_floor(task: str) -> None:
 
 
 def test_background_from_videos_module() -> None:
-    pytest.importorskip("sb3_mib.envs.videos")
     env = gym.make("sb3_mib/HurdleWalkerWalk-v0", image_size=16, background="noise", background_split="test", **FAST)
-    obs, _ = env.reset(seed=0)
-    assert obs in env.observation_space
+    first, _ = env.reset(seed=0)
+    assert first in env.observation_space
+    step, *_ = env.step(zero_action(env))
+    assert not np.array_equal(step["image"][-3:], first["image"][-3:])  # the video plays on
+    again, _ = env.reset(seed=0)  # the seed fixes the video and its start too
+    np.testing.assert_array_equal(first["image"], again["image"])
     env.close()
+
+
+def test_preview_grid() -> None:
+    from sb3_mib.envs.preview import make_grid
+
+    grid = make_grid(quality="fast", scale=1)
+    assert grid.shape == (2 * (84 + 14), 4 * 84, 3) and grid.dtype == np.uint8
 
 
 # --- bad input ---------------------------------------------------------------------------------------------------------

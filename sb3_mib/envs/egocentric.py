@@ -36,6 +36,7 @@ from dm_control.mujoco.wrapper import MjvOption  # noqa: E402
 from shimmy.dm_control_compatibility import DmControlCompatibilityV0  # noqa: E402
 
 from sb3_mib.envs.perturbations import ProprioNoise, background_mask  # noqa: E402
+from sb3_mib.envs.videos import composite, make_video_source  # noqa: E402
 
 MIN_IMAGE_SIZE = 16
 
@@ -240,10 +241,9 @@ class EgocentricEnv(DmControlCompatibilityV0):
         """The current egocentric image, channel-first (3, H, W), background replaced if configured."""
         rgb = self.camera.render()  # a view of the camera's buffer, valid until the next render
         if self.video_source is not None:
-            rgb = rgb.copy()  # the segmentation render below reuses the same buffer
+            rgb = rgb.copy()  # the segmentation render below reuses the camera's buffer
             mask = background_mask(self.camera.render(segmentation=True), self.floor_geom_ids)
-            frame = self.video_source.next_frame(self.image_size, self.image_size)
-            rgb = np.where(mask[..., None], frame, rgb)
+            rgb = composite(rgb, mask, self.video_source.next_frame(self.image_size, self.image_size))
             self.last_background_mask = mask
         return rgb.transpose(2, 0, 1)
 
@@ -357,12 +357,7 @@ def make_env(
 
     video_source = None
     if background is not None:
-        if callable(getattr(background, "next_frame", None)) and callable(getattr(background, "reset", None)):
-            video_source = background  # already a video source
-        else:
-            from sb3_mib.envs.videos import make_video_source
-
-            video_source = make_video_source(background, split=background_split)
+        video_source = make_video_source(background, split=background_split)
 
     env: gym.Env = EgocentricEnv(
         spec.builder(hurdles),

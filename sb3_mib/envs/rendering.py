@@ -16,7 +16,10 @@ Render qualities of the egocentric camera (``render_quality=``):
   under the robot and hurdles, no mirror image of the robot in the floor, a flat black sky instead
   of the blue gradient, and aliased (jagged) edges. Geometry, colours, lighting and the camera are
   unchanged, so the segmentation mask and everything that depends on it are identical.
-  Measured with ``benchmarks/env_throughput.py`` (llvmpipe, 2 cores): see the README figures.
+  Measured with ``benchmarks/env_throughput.py`` (84x84, Mesa llvmpipe on a shared 2-core VM, agent
+  steps/s of the env, paper -> fast): HurdleWalkerWalk 43 -> 517 (12x), HurdleWalkerRun 37 -> 321
+  (9x), HurdleCheetahRun 41 -> 606 (15x), AntEmpty 303 -> 440 (1.5x: its scene has no hurdles and
+  little to shadow or reflect). Rendering is almost all of a step's cost in paper quality.
 """
 
 from __future__ import annotations
