@@ -1,0 +1,208 @@
+"""Training callbacks: periodic robustness evaluation (clean, proprio white noise, natural backgrounds).
+
+:class:`RobustnessEvalCallback` is SB3's ``EvalCallback`` idea for several conditions at once: every
+``eval_freq`` steps it runs ``evaluate_policy`` on one eval env per condition, built with ``gym.make``
+from the training env's id and options plus the condition's (``proprio_noise_std``, ``background``),
+and logs ``eval/<condition>/mean_reward``, ``std_reward`` and ``mean_ep_length`` through SB3's logger
+(so they reach stdout, CSV and TensorBoard), with ``eval/env_steps`` (agent steps x action repeat). Use
+it in Python (``model.learn(callback=RobustnessEvalCallback(...))``) or from rl-zoo3's YAML/``-params``::
+
+    -params callback:"[{'sb3_mib.callbacks.RobustnessEvalCallback': dict(eval_freq=10000, n_eval_episodes=5)}]"
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Sequence
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+from stable_baselines3.common.callbacks import BaseCallback
+from stable_baselines3.common.env_util import make_vec_env
+from stable_baselines3.common.evaluation import evaluate_policy
+from stable_baselines3.common.vec_env import VecEnv, sync_envs_normalization
+
+from sb3_mib.evaluate import Condition, make_conditions
+
+# make_vec_env adds these itself; they are not options of the training env to copy.
+_NOT_ENV_OPTIONS = ("render_mode",)
+
+
+class RobustnessEvalCallback(BaseCallback):
+    """Evaluate the agent periodically on clean observations and under the zero-shot perturbations.
+
+    :param eval_freq: evaluate every this many calls of the callback (agent steps per training env).
+    :param n_eval_episodes: episodes per condition and evaluation.
+    :param conditions: the conditions, as :class:`~sb3_mib.evaluate.Condition` objects or a dict name ->
+        extra ``gym.make`` options; None: clean, white noise at ``noise_stds`` and ``background``.
+    :param noise_stds: white-noise standard deviations when ``conditions`` is None (the paper gives none; 0.1 here).
+    :param background: video folder or ``"noise"`` (offline source) for the natural-backgrounds condition
+        (test split) when ``conditions`` is None; None skips it.
+    :param env_id: env id of the eval envs; None: the training env's.
+    :param env_kwargs: ``gym.make`` options of the eval envs; None: the training env's (its spec's kwargs).
+    :param deterministic: evaluate the deterministic policy.
+    :param seed: seed of the eval envs, set once: every evaluation continues their episode sequence.
+    :param log_path: folder for ``robustness_evaluations.npz`` (timesteps, env steps, returns per condition); None: none.
+    :param verbose: 1 prints one line per condition and evaluation.
+    """
+
+    def __init__(
+        self,
+        eval_freq: int = 10_000,
+        n_eval_episodes: int = 5,
+        conditions: Sequence[Condition] | dict[str, dict[str, Any]] | None = None,
+        noise_stds: Sequence[float] = (0.1,),
+        background: str | None = "noise",
+        env_id: str | None = None,
+        env_kwargs: dict[str, Any] | None = None,
+        deterministic: bool = True,
+        seed: int = 0,
+        log_path: str | None = None,
+        verbose: int = 1,
+    ):
+        super().__init__(verbose=verbose)
+        if eval_freq < 1 or n_eval_episodes < 1:
+            raise ValueError(f"eval_freq and n_eval_episodes must be >= 1, got {eval_freq} and {n_eval_episodes}")
+        if conditions is None:
+            self.conditions = make_conditions(noise_stds, background)
+        elif isinstance(conditions, dict):
+            self.conditions = [Condition(name, dict(kwargs or {})) for name, kwargs in conditions.items()]
+        else:
+            self.conditions = list(conditions)
+        if not self.conditions:
+            raise ValueError("RobustnessEvalCallback needs at least one condition")
+        self.eval_freq = eval_freq
+        self.n_eval_episodes = n_eval_episodes
+        self.env_id = env_id
+        self.env_kwargs = env_kwargs
+        self.deterministic = deterministic
+        self.seed = seed
+        self.log_path = log_path
+        self.eval_envs: dict[str, VecEnv] = {}
+        self.action_repeat = 1
+        self.timesteps: list[int] = []
+        self.results: dict[str, list[list[float]]] = {c.name: [] for c in self.conditions}
+        self.last_mean_rewards: dict[str, float] = {}
+
+    def _training_env_options(self) -> tuple[str, dict[str, Any]]:
+        """Env id and ``gym.make`` options of the training env, from its spec."""
+        spec = self.training_env.get_attr("spec", [0])[0]
+        if spec is None:
+            raise ValueError("the training env has no spec (not made by gym.make): pass env_id and env_kwargs")
+        registered = gym.spec(spec.id)
+        options = {k: v for k, v in spec.kwargs.items() if k not in registered.kwargs and k not in _NOT_ENV_OPTIONS}
+        if spec.max_episode_steps != registered.max_episode_steps:
+            options["max_episode_steps"] = spec.max_episode_steps
+        return spec.id, options
+
+    def _init_callback(self) -> None:
+        env_id, env_kwargs = self.env_id, self.env_kwargs
+        if env_id is None or env_kwargs is None:
+            spec_id, spec_kwargs = self._training_env_options()
+            env_id = env_id or spec_id
+            env_kwargs = spec_kwargs if env_kwargs is None else env_kwargs
+        self.env_id, self.env_kwargs = env_id, dict(env_kwargs)
+        for condition in self.conditions:
+            self.eval_envs[condition.name] = make_vec_env(
+                env_id, n_envs=1, seed=self.seed, env_kwargs={**self.env_kwargs, **condition.env_kwargs}
+            )
+        try:
+            self.action_repeat = int(self.training_env.get_attr("action_repeat", [0])[0])
+        except AttributeError:
+            self.action_repeat = int(self.env_kwargs.get("action_repeat", 1))
+        if self.log_path is not None:
+            os.makedirs(self.log_path, exist_ok=True)
+
+    def _on_step(self) -> bool:
+        if self.n_calls % self.eval_freq == 0:
+            self.evaluate()
+        return True
+
+    def evaluate(self) -> dict[str, float]:
+        """Evaluate now under every condition, log the results and dump the logger.
+
+        :return: condition name -> mean return.
+        """
+        for name, env in self.eval_envs.items():
+            # Observation-normalisation statistics (if any) follow the training env's.
+            sync_envs_normalization(self.training_env, env)
+            returns, lengths = evaluate_policy(
+                self.model,
+                env,
+                n_eval_episodes=self.n_eval_episodes,
+                deterministic=self.deterministic,
+                return_episode_rewards=True,
+            )
+            mean_reward, std_reward = float(np.mean(returns)), float(np.std(returns))
+            self.results[name].append(list(map(float, returns)))  # type: ignore[arg-type]
+            self.last_mean_rewards[name] = mean_reward
+            self.logger.record(f"eval/{name}/mean_reward", mean_reward)
+            self.logger.record(f"eval/{name}/std_reward", std_reward)
+            self.logger.record(f"eval/{name}/mean_ep_length", float(np.mean(lengths)))
+            if self.verbose >= 1:
+                print(f"Eval {name} num_timesteps={self.num_timesteps}: episode_reward={mean_reward:.2f} +/- {std_reward:.2f}")
+        self.timesteps.append(self.num_timesteps)
+        self.logger.record("eval/env_steps", self.num_timesteps * self.action_repeat)
+        self.logger.record("time/total_timesteps", self.num_timesteps, exclude="tensorboard")
+        self.logger.dump(self.num_timesteps)
+        if self.log_path is not None:
+            np.savez(
+                os.path.join(self.log_path, "robustness_evaluations.npz"),
+                timesteps=np.asarray(self.timesteps),
+                env_steps=np.asarray(self.timesteps) * self.action_repeat,
+                **{f"results_{name}": np.asarray(values) for name, values in self.results.items()},
+            )
+        return dict(self.last_mean_rewards)
+
+    def _on_training_end(self) -> None:
+        for env in self.eval_envs.values():
+            env.close()
+
+
+class ProgressCSVCallback(BaseCallback):
+    """Add a CSV output (``progress.csv``) to the model's SB3 logger, so every logged key also lands in a CSV file.
+
+    rl-zoo3 configures SB3's logger with stdout (and TensorBoard with ``-tb``) only; this callback, listed
+    in ``hyperparams/mib_sac.yml``, adds SB3's own ``CSVOutputFormat``, so ``train/kl``, ``train/info_nce``,
+    ``eval/...`` reach a CSV in the run folder beside the model.
+
+    :param folder: where ``progress.csv`` goes; None: the training env's Monitor folder (rl-zoo3's run
+        folder), else the logger's folder (the TensorBoard run), else the current directory.
+    :param filename: the file name.
+    """
+
+    def __init__(self, folder: str | None = None, filename: str = "progress.csv"):
+        super().__init__()
+        self.folder = folder
+        self.filename = filename
+        self.path: str | None = None
+        self._writer: Any = None
+
+    def _default_folder(self) -> str:
+        for env in getattr(self.training_env, "envs", []):
+            # A Monitor-wrapped env (rl-zoo3 wraps each training env in one) knows its file.
+            writer = getattr(env, "results_writer", None)
+            if writer is not None and getattr(writer, "file_handler", None) is not None:
+                return os.path.dirname(os.path.abspath(writer.file_handler.name))
+        return self.model.logger.get_dir() or os.getcwd()
+
+    def _on_training_start(self) -> None:
+        from stable_baselines3.common.logger import CSVOutputFormat
+
+        folder = self.folder or self._default_folder()
+        os.makedirs(folder, exist_ok=True)
+        self.path = os.path.join(folder, self.filename)
+        # A new file per learn() call; rl-zoo3 gives every run (continued ones too) its own folder.
+        self._writer = CSVOutputFormat(self.path)
+        self.model.logger.output_formats.append(self._writer)
+
+    def _on_step(self) -> bool:
+        return True
+
+    def _on_training_end(self) -> None:
+        # Idempotent: rl-zoo3 calls on_training_end of its first callback once more after learn().
+        if self._writer is not None:
+            self.model.logger.output_formats.remove(self._writer)
+            self._writer.close()
+            self._writer = None
