@@ -35,7 +35,8 @@ def sac_ae_weight_init(module: nn.Module) -> None:
     elif isinstance(module, nn.Conv2d):
         # Delta-orthogonal (Xiao et al. 2018): only the kernel's centre tap is non-zero.
         module.weight.data.fill_(0.0)
-        module.bias.data.fill_(0.0)
+        if module.bias is not None:
+            module.bias.data.fill_(0.0)
         mid = module.weight.size(2) // 2
         nn.init.orthogonal_(module.weight.data[:, :, mid, mid], gain=nn.init.calculate_gain("relu"))
 

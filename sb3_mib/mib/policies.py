@@ -45,7 +45,7 @@ class MIBActor(Actor):
 
     def __init__(self, *args: Any, log_std_bounds: tuple[float, float] = (-10.0, 2.0), **kwargs: Any):
         super().__init__(*args, **kwargs)
-        self.log_std_bounds = tuple(log_std_bounds)
+        self.log_std_bounds = (float(log_std_bounds[0]), float(log_std_bounds[1]))
 
     def _get_constructor_parameters(self) -> dict[str, Any]:
         data = super()._get_constructor_parameters()
@@ -57,7 +57,7 @@ class MIBActor(Actor):
         latent_pi = self.latent_pi(features)
         mean_actions = self.mu(latent_pi)
         log_std_min, log_std_max = self.log_std_bounds
-        log_std = log_std_min + 0.5 * (log_std_max - log_std_min) * (th.tanh(self.log_std(latent_pi)) + 1.0)
+        log_std = log_std_min + 0.5 * (log_std_max - log_std_min) * (th.tanh(self.log_std(latent_pi)) + 1.0)  # type: ignore[operator]
         return mean_actions, log_std, {}
 
     def get_action_dist_params(self, obs: PyTorchObs) -> tuple[th.Tensor, th.Tensor, dict[str, th.Tensor]]:
@@ -92,7 +92,7 @@ class MIBPolicy(SACPolicy):
     """
 
     actor: MIBActor
-    features_extractor: MIBExtractor
+    encoder: MIBExtractor
 
     def __init__(
         self,
@@ -133,7 +133,7 @@ class MIBPolicy(SACPolicy):
             features_extractor_kwargs["image_keys"] = tuple(image_keys)
         if vector_keys is not None:
             features_extractor_kwargs["vector_keys"] = tuple(vector_keys)
-        self.log_std_bounds = tuple(log_std_bounds)
+        self.log_std_bounds = (float(log_std_bounds[0]), float(log_std_bounds[1]))
         self.projection_hidden_dim = projection_hidden_dim
         super().__init__(
             observation_space,
@@ -153,6 +153,7 @@ class MIBPolicy(SACPolicy):
 
     def _build(self, lr_schedule: Schedule) -> None:
         self.actor = self.make_actor()
+        assert isinstance(self.actor.features_extractor, MIBExtractor), "features_extractor_class must subclass MIBExtractor"
         self.encoder = self.actor.features_extractor
         # The actor sees j_t detached: its optimizer holds the actor's own layers only.
         self.actor.optimizer = self.optimizer_class(

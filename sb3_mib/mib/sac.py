@@ -21,6 +21,7 @@ from stable_baselines3.common.noise import ActionNoise
 from stable_baselines3.common.policies import BasePolicy
 from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, Schedule
 from stable_baselines3.common.utils import polyak_update
+from stable_baselines3.sac.policies import SACPolicy
 
 from sb3_mib import losses
 from sb3_mib.augment import random_shift
@@ -53,7 +54,7 @@ class SAC(SB3SAC):
 
     def __init__(
         self,
-        policy: str | type[BasePolicy],
+        policy: str | type[SACPolicy],
         env: GymEnv | str,
         learning_rate: float | Schedule = 1e-3,
         buffer_size: int = 100_000,
@@ -162,7 +163,7 @@ class SAC(SB3SAC):
         if not self.is_mib:
             return
         self.mib_optimizer = th.optim.Adam(self.policy.mib_parameters(), lr=self.mib_learning_rate)
-        if self.ent_coef_optimizer is not None:
+        if self.ent_coef_optimizer is not None and self.log_ent_coef is not None:
             # SAC-AE's temperature optimizer uses beta1 = 0.5.
             self.ent_coef_optimizer = th.optim.Adam([self.log_ent_coef], lr=self.lr_schedule(1), betas=(0.5, 0.999))
         policy = self.policy
@@ -275,6 +276,7 @@ class SAC(SB3SAC):
         metrics["actor_loss"].append(actor_loss.detach())
         metrics["ent_coef"].append(ent_coef)
         if self.ent_coef_optimizer is not None and self.log_ent_coef is not None:
+            assert isinstance(self.target_entropy, float)
             ent_coef_loss = -(self.log_ent_coef * (log_prob.detach() + self.target_entropy)).mean()
             self.ent_coef_optimizer.zero_grad(set_to_none=True)
             ent_coef_loss.backward()
