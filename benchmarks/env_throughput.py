@@ -10,7 +10,8 @@ interleaved step by step on identical trajectories, so that other load on the ma
   renders with no wrapper (the baseline of the ``env/raw`` ratio);
 - ``raw_render``: the same loop rendering with ``physics.render(H, W, camera_id=...)`` each step, the
   usual dm_control idiom, which builds a new ``Camera`` (and ``MjvScene``) per call;
-- ``subproc``: SB3's ``SubprocVecEnv`` with 2 workers (agent steps of both workers per second).
+- ``subproc``: SB3's ``SubprocVecEnv`` with 2 workers (agent steps of both workers per second);
+- ``render/s``, ``seg/s``: egocentric RGB and segmentation renders per second alone (no physics).
 
 It prints ``env/raw`` (the wrapper's cost; target >= 0.9) and ``subproc/env`` and writes everything to
 JSON. Usage::
@@ -86,6 +87,7 @@ class RawLoop:
         self.render()
 
     def render(self) -> np.ndarray:
+        """One egocentric render, as the env does it (or with ``physics.render``)."""
         if self.camera is not None:
             return self.camera.render(scene_option=self.option, render_flag_overrides=self.overrides)
         return self.physics.render(
@@ -93,6 +95,7 @@ class RawLoop:
         )
 
     def step(self, action: np.ndarray) -> None:
+        """The env's agent step: ``action_repeat`` control steps (fewer at the episode's end), one render."""
         for _ in range(self.spec.action_repeat):
             timestep = self.dm_env.step(action)
             if timestep.last():
@@ -102,6 +105,7 @@ class RawLoop:
             self.dm_env.reset()
 
     def close(self) -> None:
+        """Free the dm_env."""
         self.dm_env.close()
 
 
@@ -109,29 +113,50 @@ def bench_paired(env_id: str, quality: str, steps: int, image_size: int, seed: i
     """Agent steps per second of the env, the raw loop and the ``physics.render`` loop, interleaved step by step.
 
     The three replay the same actions from the same seed (identical trajectories, hence identical scenes
-    to render) and take turns at every step, so load from other processes hits all three alike.
+    to render) and take turns at every step, in a rotating order, so that load from other processes and
+    the cost of switching GL contexts hit all three alike.
     """
     env = gym.make(env_id, render_quality=quality, image_size=image_size)
     env.reset(seed=seed)
     raw = RawLoop(env_id, quality, image_size, persistent_camera=True, seed=seed)
     raw_render = RawLoop(env_id, quality, image_size, persistent_camera=False, seed=seed)
-    clock = time.perf_counter
-    t_env = t_raw = t_render = 0.0
-    for action in make_actions(env_id, steps, seed):
-        t0 = clock()
+
+    def env_step(action: np.ndarray) -> None:
         _, _, terminated, truncated, _ = env.step(action)
         if terminated or truncated:
             env.reset()
-        t1 = clock()
-        raw.step(action)
-        t2 = clock()
-        raw_render.step(action)
-        t3 = clock()
-        t_env, t_raw, t_render = t_env + t1 - t0, t_raw + t2 - t1, t_render + t3 - t2
+
+    loops = [env_step, raw.step, raw_render.step]
+    times = [0.0, 0.0, 0.0]
+    clock = time.perf_counter
+    for step, action in enumerate(make_actions(env_id, steps, seed)):
+        # Rotate who goes first: a loop that follows another one's GL work pays for the context switch.
+        for k in range(3):
+            which = (step + k) % 3
+            start = clock()
+            loops[which](action)
+            times[which] += clock() - start
+    t_env, t_raw, t_render = times
     assert np.array_equal(env.unwrapped.physics.data.qpos, raw.physics.data.qpos), "the loops diverged"
     for closable in (env, raw, raw_render):
         closable.close()
     return {"env_sps": steps / t_env, "raw_sps": steps / t_raw, "raw_render_sps": steps / t_render}
+
+
+def bench_render(env_id: str, quality: str, n: int, image_size: int) -> dict[str, float]:
+    """Egocentric renders per second alone (RGB and segmentation), no physics, from the env's camera."""
+    env = gym.make(env_id, render_quality=quality, image_size=image_size)
+    env.reset(seed=0)
+    camera = env.unwrapped.camera
+    out = {}
+    for key, segmentation in (("renders_per_s", False), ("segmentation_renders_per_s", True)):
+        camera.render(segmentation=segmentation)
+        start = time.perf_counter()
+        for _ in range(n):
+            camera.render(segmentation=segmentation)
+        out[key] = n / (time.perf_counter() - start)
+    env.close()
+    return out
 
 
 def bench_subproc(env_id: str, quality: str, steps: int, image_size: int, n_envs: int = 2, seed: int = 0) -> float:
@@ -190,6 +215,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         env_id = f"sb3_mib/{name}"
         for quality in args.qualities:
             paired = bench_paired(env_id, quality, args.steps, args.image_size)
+            renders = bench_render(env_id, quality, args.steps, args.image_size)
             raw, env_sps, raw_render = paired["raw_sps"], paired["env_sps"], paired["raw_render_sps"]
             sub = None if args.no_subproc else bench_subproc(env_id, quality, args.steps, args.image_size)
             row = {
@@ -198,13 +224,15 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
                 "env_sps": env_sps,
                 "env_over_raw": env_sps / raw,
                 "subproc2_sps": sub,
+                **renders,
             }
             row["subproc_over_env"] = None if sub is None else sub / env_sps
             results["tasks"].setdefault(name, {})[quality] = row
             sub_txt = "-" if sub is None else f"{sub:9.1f}"
             ratio_txt = "-" if sub is None else f"{sub / env_sps:8.2f}"
             speeds = f"{raw_render:10.1f} {raw:8.1f} {env_sps:8.1f} {env_sps / raw:8.2f}"
-            print(f"{name:<22} {quality:<6} {speeds} {sub_txt:>9} {ratio_txt:>8}", flush=True)
+            render_txt = f"{renders['renders_per_s']:9.1f} {renders['segmentation_renders_per_s']:7.1f}"
+            print(f"{name:<22} {quality:<6} {speeds} {sub_txt:>9} {ratio_txt:>8} {render_txt}", flush=True)
     for name, rows in results["tasks"].items():
         if "paper" in rows and "fast" in rows:
             rows["fast_over_paper_env"] = rows["fast"]["env_sps"] / rows["paper"]["env_sps"]

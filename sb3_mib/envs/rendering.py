@@ -16,10 +16,12 @@ Render qualities of the egocentric camera (``render_quality=``):
   under the robot and hurdles, no mirror image of the robot in the floor, a flat black sky instead
   of the blue gradient, and aliased (jagged) edges. Geometry, colours, lighting and the camera are
   unchanged, so the segmentation mask and everything that depends on it are identical.
-  Measured with ``benchmarks/env_throughput.py`` (84x84, Mesa llvmpipe on a shared 2-core VM, agent
-  steps/s of the env, paper -> fast): HurdleWalkerWalk 43 -> 517 (12x), HurdleWalkerRun 37 -> 321
-  (9x), HurdleCheetahRun 41 -> 606 (15x), AntEmpty 303 -> 440 (1.5x: its scene has no hurdles and
-  little to shadow or reflect). Rendering is almost all of a step's cost in paper quality.
+  Measured with ``benchmarks/env_throughput.py`` (84x84, Mesa llvmpipe on a shared 2-core VM; runs
+  vary by +-30%): egocentric renders/s paper -> fast about 30-70 -> 600-2200 (segmentation ~500-2500);
+  env agent steps/s paper -> fast: HurdleWalkerWalk 49 -> 459 (9x), HurdleWalkerRun 48 -> 541 (11x),
+  HurdleCheetahRun 41 -> 502 (12x), AntEmpty 184 -> 319 (1.7x: no hurdles, little to shadow or
+  reflect, and its physics is a larger share of the step). In paper quality rendering is almost all
+  of a step's cost.
 """
 
 from __future__ import annotations
