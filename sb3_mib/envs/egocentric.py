@@ -171,6 +171,8 @@ class EgocentricEnv(DmControlCompatibilityV0):
         video_source: Any = None,
         render_mode: str | None = None,
     ):
+        # An instance dict first: Shimmy's __init__ writes render_fps into self.metadata (else the class dict).
+        self.metadata = dict(self.metadata)
         third_person_option = MjvOption()
         for group in spec.geom_groups_on:
             third_person_option.geomgroup[group] = 1
@@ -193,8 +195,7 @@ class EgocentricEnv(DmControlCompatibilityV0):
         self.control_dt = float(dm_env.control_timestep())
         # Agent steps per episode (the last one may repeat fewer times).
         self.max_agent_steps = math.ceil(spec.control_steps / action_repeat)
-        # Instance copy: Shimmy writes render_fps into the class-level dict.
-        self.metadata = {"render_modes": ["rgb_array"], "render_fps": round(1.0 / (self.control_dt * action_repeat))}
+        self.metadata["render_fps"] = round(1.0 / (self.control_dt * action_repeat))
 
         image_shape = (3 * frame_stack, image_size, image_size)
         self.observation_space = gym.spaces.Dict(
@@ -290,7 +291,7 @@ class EgocentricEnv(DmControlCompatibilityV0):
         self._stack[-3:] = self._frame()
         terminated = truncated = False
         if timestep.last():
-            terminated = timestep.discount == 0
+            terminated = bool(timestep.discount == 0)
             truncated = not terminated
         return self._obs(timestep.observation), float(reward), terminated, truncated, {"discount": float(timestep.discount)}
 
