@@ -147,12 +147,10 @@ class RobustnessEvalCallback(BaseCallback):
         self.logger.record("time/total_timesteps", self.num_timesteps, exclude="tensorboard")
         self.logger.dump(self.num_timesteps)
         if self.log_path is not None:
-            np.savez(
-                os.path.join(self.log_path, "robustness_evaluations.npz"),
-                timesteps=np.asarray(self.timesteps),
-                env_steps=np.asarray(self.timesteps) * self.action_repeat,
-                **{f"results_{name}": np.asarray(values) for name, values in self.results.items()},
-            )
+            arrays = {f"results_{name}": np.asarray(values) for name, values in self.results.items()}
+            arrays["timesteps"] = np.asarray(self.timesteps)
+            arrays["env_steps"] = arrays["timesteps"] * self.action_repeat
+            np.savez(os.path.join(self.log_path, "robustness_evaluations.npz"), **arrays)  # type: ignore[arg-type]
         return dict(self.last_mean_rewards)
 
     def _on_training_end(self) -> None:

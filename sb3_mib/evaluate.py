@@ -31,9 +31,12 @@ import sys
 from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
+
+if TYPE_CHECKING:
+    from stable_baselines3.common.base_class import BaseAlgorithm
 
 CLEAN = "clean"
 NATURAL_BACKGROUNDS = "natural_backgrounds"
@@ -234,7 +237,7 @@ def read_run_config(run_dir: Path, env_id: str) -> tuple[dict[str, Any], int | N
     return env_kwargs, seed
 
 
-def algorithms() -> dict[str, type]:
+def algorithms() -> dict[str, type[BaseAlgorithm]]:
     """rl-zoo3's algorithms with sb3-mib's registered (``mib_sac``, ``sac``, ``tqc``, ...)."""
     try:
         from sb3_mib.zoo import register
@@ -340,7 +343,7 @@ def find_runs(log_folder: Path, algo: str, env_id: str, load_best: bool = False)
     return runs
 
 
-def load_model(run: ModelRun, algos: dict[str, type], device: str = "auto") -> Any:
+def load_model(run: ModelRun, algos: dict[str, type[BaseAlgorithm]], device: str = "auto") -> BaseAlgorithm:
     """Load a model for evaluation only (an off-policy model gets a 1-transition replay buffer).
 
     :param run: the model.
@@ -406,7 +409,7 @@ def run_evaluation(
     deterministic: bool = True,
     device: str = "auto",
     progress: bool = True,
-    algos: dict[str, type] | None = None,
+    algos: dict[str, type[BaseAlgorithm]] | None = None,
 ) -> list[dict[str, Any]]:
     """Evaluate every model under every condition.
 

@@ -123,7 +123,8 @@ def _patch_exp_manager(module: ModuleType) -> None:
     original_read: Callable[..., tuple[dict, dict]] = manager.read_hyperparameters
     original_preprocess: Callable[..., Any] = manager._preprocess_hyperparams
     # rl-zoo3's own default: hyperparams/ in its package folder or the folder above it.
-    zoo_default_dirs = (Path(module.__file__).parent, Path(module.__file__).parent.parent)
+    zoo_dir = Path(str(module.__file__)).parent
+    zoo_default_dirs = (zoo_dir, zoo_dir.parent)
 
     @functools.wraps(original_init)
     def __init__(self: Any, *args: Any, **kwargs: Any) -> None:
