@@ -65,7 +65,7 @@ class ZooHookFinder:
             self._searching.discard(fullname)
         if spec is None or spec.loader is None:
             return None
-        spec.loader = _PatchingLoader(spec.loader)
+        spec.loader = _PatchingLoader(spec.loader)  # type: ignore[assignment]  (duck-typed Loader)
         return spec
 
 
