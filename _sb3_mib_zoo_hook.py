@@ -27,7 +27,7 @@ DISABLE_ENV_VAR = "SB3_MIB_NO_ZOO_HOOK"
 TARGETS = frozenset({"rl_zoo3.utils", "rl_zoo3.hyperparams_opt", "rl_zoo3.exp_manager"})
 
 
-class _PatchingLoader:
+class _PatchingLoader:  # an importlib Loader by duck typing (importlib.abc costs ~40 ms to import)
     """Wraps a module's real loader: executes the module, then applies sb3-mib's registration to it."""
 
     def __init__(self, loader: Any):
@@ -65,7 +65,7 @@ class ZooHookFinder:
             self._searching.discard(fullname)
         if spec is None or spec.loader is None:
             return None
-        spec.loader = _PatchingLoader(spec.loader)  # type: ignore[assignment]  (duck-typed Loader)
+        spec.loader = _PatchingLoader(spec.loader)  # type: ignore[assignment]
         return spec
 
 
