@@ -209,3 +209,18 @@ def test_bad_inputs_give_clear_errors(tmp_path: Path):
         plots.main(["--env", ENV_ID, "-f", str(tmp_path), "--algo", "mib_sac"])
     with pytest.raises(SystemExit, match="does not exist"):
         plots.main(["--env", ENV_ID, "--run", f"mib={tmp_path / 'missing'}"])
+
+
+def test_quickstart_pipeline_at_a_tiny_scale(tmp_path: Path, capsys: pytest.CaptureFixture):
+    """The README's main job (``python -m sb3_mib.quickstart``), cut to 60 steps and 10-step episodes."""
+    from sb3_mib import quickstart
+
+    folder = tmp_path / "qs"
+    quickstart.main(
+        ["-n", "60", "--eval-episodes", "1", "-f", str(folder), "--env-kwargs", "image_size:32", "max_episode_steps:10"]
+    )
+    out = capsys.readouterr().out
+    assert "$ python -m sb3_mib.train --algo mib_sac" in out and "| mib_sac | 1 |" in out
+    assert (folder / "mib_sac" / f"{ENV_DIR}_1" / f"{ENV_DIR}.zip").is_file()
+    assert (folder / "evaluation" / "evaluation.md").is_file()
+    assert (folder / "learning_curve.png").read_bytes()[:4] == b"\x89PNG"

@@ -1,0 +1,85 @@
+"""``python -m sb3_mib.quickstart``: the short main job, sized for a 2-core CPU (a few minutes).
+
+It runs the three commands of the full pipeline in turn, printing each one so it can be rerun alone:
+
+1. ``python -m sb3_mib.train`` (rl-zoo3): a short MIB training on a hurdle task, with a progress bar,
+   periodic evaluation and a saved model in ``<folder>/mib_sac/<env>_<id>/``;
+2. ``python -m sb3_mib.evaluate``: the robustness table (clean, white noise, natural backgrounds);
+3. ``python -m sb3_mib.plots``: the learning curve as a PNG.
+
+The scale-down from the paper, stated because results at this size say nothing about the paper's numbers:
+2000 agent steps (4000 environment steps, against the paper's 500K), 48x48 images instead of 84x84,
+fast rendering, batch 32, 256-unit hidden layers instead of 1024, 500 random steps instead of 1000. The
+MIB model itself (encoders, stochastic bottleneck, InfoNCE with the bilinear score) is the paper's.
+"""
+
+from __future__ import annotations
+
+import argparse
+import shlex
+import sys
+import time
+from collections.abc import Sequence
+from pathlib import Path
+
+POLICY_KWARGS = (
+    "dict(net_arch=[256, 256], projection_hidden_dim=256, "
+    "features_extractor_kwargs=dict(vector_hidden_dim=256, fusion_hidden_dim=256))"
+)
+
+
+def commands(
+    env_id: str, n_timesteps: int, folder: Path, seeds: Sequence[int], eval_episodes: int, env_kwargs: Sequence[str] = ()
+) -> list[list[str]]:
+    """The module invocations the quickstart runs: one training per seed, the evaluation, the plot.
+
+    :param env_id: the task.
+    :param n_timesteps: training budget in agent steps.
+    :param folder: rl-zoo3 log folder; the evaluation and the PNG go there too.
+    :param seeds: training seeds (two or more give the plot a confidence band).
+    :param eval_episodes: episodes per condition in the evaluation.
+    :param env_kwargs: extra ``key:value`` env options (rl-zoo3 syntax), after the quickstart's own.
+    :return: ``[module, *args]`` lists.
+    """
+    train = [
+        "sb3_mib.train", "--algo", "mib_sac", "--env", env_id, "-n", str(n_timesteps), "--progress",
+        "-f", str(folder), "--eval-freq", str(max(n_timesteps // 4, 1)), "--eval-episodes", "2",
+        "--env-kwargs", "image_size:48", "render_quality:'fast'", *env_kwargs,
+        "-params", "batch_size:32", "learning_starts:500", "buffer_size:10000", f"policy_kwargs:{POLICY_KWARGS}",
+    ]  # fmt: skip
+    runs = [[*train, "--seed", str(seed)] for seed in seeds]
+    evaluate = [
+        "sb3_mib.evaluate", "--env", env_id, "-f", str(folder), "--algo", "mib_sac", "-n", str(eval_episodes),
+        "--noise-stds", "0.1", "-o", str(folder / "evaluation"),
+    ]  # fmt: skip
+    plot = ["sb3_mib.plots", "--env", env_id, "-f", str(folder), "--algo", "mib_sac", "-o", str(folder / "learning_curve.png")]
+    return [*runs, evaluate, plot]
+
+
+def main(argv: Sequence[str] | None = None) -> None:
+    """Run the short train -> evaluate -> plot pipeline.
+
+    :param argv: arguments without the program name (default: ``sys.argv[1:]``).
+    """
+    parser = argparse.ArgumentParser(prog="python -m sb3_mib.quickstart", description=__doc__.split("\n\n")[0])
+    parser.add_argument("--env", default="sb3_mib/HurdleWalkerWalk-v0", help="task id")
+    parser.add_argument("-n", "--n-timesteps", type=int, default=2000, help="training budget in AGENT steps (2000)")
+    parser.add_argument("--seeds", type=int, nargs="+", default=[0], help="training seeds (two or more: a CI band)")
+    parser.add_argument("--eval-episodes", type=int, default=3, help="evaluation episodes per condition (3)")
+    parser.add_argument("-f", "--folder", type=Path, default=Path("quickstart"), help="output folder (quickstart/)")
+    parser.add_argument("--env-kwargs", nargs="+", default=[], help="more env options, rl-zoo3 syntax (image_size:64)")
+    args = parser.parse_args(argv)
+
+    from sb3_mib import evaluate, plots, train
+
+    entry_points = {"sb3_mib.train": train.main, "sb3_mib.evaluate": evaluate.main, "sb3_mib.plots": plots.main}
+    steps = commands(args.env, args.n_timesteps, args.folder, args.seeds, args.eval_episodes, args.env_kwargs)
+    for module, *module_args in steps:
+        print(f"\n$ python -m {module} {shlex.join(module_args)}\n", flush=True)
+        start = time.perf_counter()
+        entry_points[module](module_args)
+        print(f"({module} took {time.perf_counter() - start:.0f} s)", flush=True)
+
+
+if __name__ == "__main__":
+    main(sys.argv[1:])
