@@ -166,7 +166,8 @@ class ProgressCSVCallback(BaseCallback):
     ``eval/...`` reach a CSV in the run folder beside the model.
 
     :param folder: where ``progress.csv`` goes; None: the training env's Monitor folder (rl-zoo3's run
-        folder), else the logger's folder (the TensorBoard run), else the current directory.
+        folder), else the logger's folder (the TensorBoard run), else nowhere (rl-zoo3's Optuna trials
+        log neither).
     :param filename: the file name.
     """
 
@@ -177,18 +178,20 @@ class ProgressCSVCallback(BaseCallback):
         self.path: str | None = None
         self._writer: Any = None
 
-    def _default_folder(self) -> str:
+    def _default_folder(self) -> str | None:
         for env in getattr(self.training_env, "envs", []):
             # A Monitor-wrapped env (rl-zoo3 wraps each training env in one) knows its file.
             writer = getattr(env, "results_writer", None)
             if writer is not None and getattr(writer, "file_handler", None) is not None:
                 return os.path.dirname(os.path.abspath(writer.file_handler.name))
-        return self.model.logger.get_dir() or os.getcwd()
+        return self.model.logger.get_dir()
 
     def _on_training_start(self) -> None:
         from stable_baselines3.common.logger import CSVOutputFormat
 
         folder = self.folder or self._default_folder()
+        if folder is None:
+            return
         os.makedirs(folder, exist_ok=True)
         self.path = os.path.join(folder, self.filename)
         # A new file per learn() call; rl-zoo3 gives every run (continued ones too) its own folder.
