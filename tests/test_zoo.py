@@ -63,6 +63,16 @@ def test_hook_imports_nothing_heavy_and_can_be_switched_off():
     assert run_python("-c", check, env={"SB3_MIB_NO_ZOO_HOOK": "1"}).stdout.strip() == "False"
 
 
+def test_installed_pth_registers_with_plain_rl_zoo3():
+    """With the package installed (pip install [-e] .), no bootstrap is needed: the .pth installs the hook."""
+    import site
+
+    if not any(Path(folder, "sb3_mib_zoo_hook.pth").is_file() for folder in site.getsitepackages()):
+        pytest.skip("sb3_mib_zoo_hook.pth is not installed (the install predates the pyproject hook entries)")
+    check = "import rl_zoo3.utils as u; print('mib_sac' in u.ALGOS)"
+    assert run_python("-c", check).stdout.strip() == "True"
+
+
 def test_register_is_idempotent_and_fills_rl_zoo3():
     from rl_zoo3.exp_manager import ExperimentManager
     from rl_zoo3.hyperparams_opt import HYPERPARAMS_CONVERTER, HYPERPARAMS_SAMPLER
