@@ -29,6 +29,18 @@ from sb3_mib.evaluate import Condition, make_conditions
 _NOT_ENV_OPTIONS = ("render_mode",)
 
 
+def monitor_folder(venv: VecEnv) -> str | None:
+    """The folder of the first Monitor file of a (Dummy)VecEnv: rl-zoo3's run folder; None if there is none.
+
+    :param venv: the training env.
+    """
+    for env in getattr(venv, "envs", []):
+        writer = getattr(env, "results_writer", None)
+        if writer is not None and getattr(writer, "file_handler", None) is not None:
+            return os.path.dirname(os.path.abspath(writer.file_handler.name))
+    return None
+
+
 class RobustnessEvalCallback(BaseCallback):
     """Evaluate the agent periodically on clean observations and under the zero-shot perturbations.
 
@@ -43,7 +55,9 @@ class RobustnessEvalCallback(BaseCallback):
     :param env_kwargs: ``gym.make`` options of the eval envs; None: the training env's (its spec's kwargs).
     :param deterministic: evaluate the deterministic policy.
     :param seed: seed of the eval envs, set once: every evaluation continues their episode sequence.
-    :param log_path: folder for ``robustness_evaluations.npz`` (timesteps, env steps, returns per condition); None: none.
+    :param log_path: folder for ``robustness_evaluations.npz`` (timesteps, env steps, returns per condition,
+        what ``python -m sb3_mib.plots --source robustness`` reads); None: the training env's Monitor folder
+        (rl-zoo3's run folder) if it has one, else no file.
     :param verbose: 1 prints one line per condition and evaluation.
     """
 
@@ -111,6 +125,8 @@ class RobustnessEvalCallback(BaseCallback):
             self.action_repeat = int(self.training_env.get_attr("action_repeat", [0])[0])
         except AttributeError:
             self.action_repeat = int(self.env_kwargs.get("action_repeat", 1))
+        if self.log_path is None:
+            self.log_path = monitor_folder(self.training_env)
         if self.log_path is not None:
             os.makedirs(self.log_path, exist_ok=True)
 
@@ -179,12 +195,8 @@ class ProgressCSVCallback(BaseCallback):
         self._writer: Any = None
 
     def _default_folder(self) -> str | None:
-        for env in getattr(self.training_env, "envs", []):
-            # A Monitor-wrapped env (rl-zoo3 wraps each training env in one) knows its file.
-            writer = getattr(env, "results_writer", None)
-            if writer is not None and getattr(writer, "file_handler", None) is not None:
-                return os.path.dirname(os.path.abspath(writer.file_handler.name))
-        return self.model.logger.get_dir()
+        # rl-zoo3 wraps each training env in a Monitor writing to the run folder.
+        return monitor_folder(self.training_env) or self.model.logger.get_dir()
 
     def _on_training_start(self) -> None:
         from stable_baselines3.common.logger import CSVOutputFormat

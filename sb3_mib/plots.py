@@ -121,6 +121,8 @@ def mean_and_ci(curves: Sequence[tuple[np.ndarray, np.ndarray]], reps: int = 100
     """
     start = max(float(x[0]) for x, _ in curves)
     stop = min(float(x[-1]) for x, _ in curves)
+    if stop < start:
+        raise ValueError(f"the runs share no step range (one ends at {stop:g} before another starts at {start:g})")
     grid = np.unique(np.concatenate([x[(x >= start) & (x <= stop)] for x, _ in curves]))
     if len(grid) > points:
         grid = np.linspace(start, stop, points)
@@ -177,7 +179,8 @@ def plot(
         for label, curves in by_method.items():
             band = mean_and_ci(curves, reps=reps)
             stats.setdefault(panel, {})[label] = band
-            (line,) = ax.plot(band["x"], band["mean"], label=f"{label} ({band['n_runs']} seeds)")
+            seeds = f"{band['n_runs']} seed{'s' if band['n_runs'] > 1 else ''}"
+            (line,) = ax.plot(band["x"], band["mean"], label=f"{label} ({seeds})")
             ax.fill_between(band["x"], band["low"], band["high"], color=line.get_color(), alpha=0.25, linewidth=0)
         ax.set_xlabel("environment steps")
         ax.set_ylabel("episode return")

@@ -62,6 +62,11 @@ def test_robustness_eval_logs_every_condition_to_csv_and_tensorboard(tmp_path: P
     assert list(saved["timesteps"]) == [20, 40] and list(saved["env_steps"]) == [40, 80]
     assert saved["results_clean"].shape == (2, 1)
     assert callback.last_mean_rewards.keys() == set(conditions)
+    # What `python -m sb3_mib.plots --source robustness` draws: one panel per condition.
+    from sb3_mib.plots import load_curves
+
+    curves = load_curves(tmp_path, "robustness")
+    assert set(curves) == set(conditions) and list(curves["clean"][0]) == [20, 40]
 
 
 def _wrappers(env):

@@ -206,6 +206,18 @@ def test_evaluate_and_plot_zoo_runs(zoo_run: Path, tmp_path: Path):
     assert steps[0] == 40 and len(steps) == len(returns) == 6  # 120 agent steps = six 20-step episodes
 
 
+def test_mean_and_confidence_band_across_seeds():
+    from sb3_mib.plots import mean_and_ci
+
+    x = np.array([0.0, 10.0, 20.0])
+    band = mean_and_ci([(x, np.array([0.0, 1.0, 2.0])), (x + 5, np.array([2.0, 3.0, 4.0]))], reps=200)
+    assert list(band["x"]) == [5.0, 10.0, 15.0, 20.0]  # the steps both runs reached
+    assert np.allclose(band["mean"], [1.25, 1.75, 2.25, 2.75])  # means of the two runs interpolated onto that grid
+    assert np.all(band["low"] <= band["mean"]) and np.all(band["mean"] <= band["high"]) and band["n_runs"] == 2
+    with pytest.raises(ValueError, match="share no step range"):
+        mean_and_ci([(x, x), (x + 100, x)])
+
+
 def test_bad_inputs_give_clear_errors(tmp_path: Path):
     from sb3_mib import plots
 
