@@ -38,9 +38,18 @@ class _PatchingLoader:  # an importlib Loader by duck typing (importlib.abc cost
 
     def exec_module(self, module: ModuleType) -> None:
         self._loader.exec_module(module)
-        from sb3_mib.zoo import patch_module
+        try:
+            from sb3_mib.zoo import patch_module
 
-        patch_module(module)
+            patch_module(module)
+        except Exception as error:  # a broken sb3-mib must not break rl-zoo3 for every other algorithm
+            import warnings
+
+            warnings.warn(
+                f"sb3-mib could not register mib_sac with {module.__name__}: {error!r} "
+                f"(set {DISABLE_ENV_VAR}=1 to skip sb3-mib's rl-zoo3 hook)",
+                stacklevel=2,
+            )
 
     def __getattr__(self, name: str) -> Any:
         # get_source, get_code, is_package, ...: whatever the real loader offers (inspect, pdb, coverage).
