@@ -129,3 +129,24 @@ def test_unknown_task_and_empty_log_folder(tmp_path: Path):
         evaluate.main(["--env", "sb3_mib/HurdleWalkerWalks-v0", "--model", "mib_sac=m.zip"])
     with pytest.raises(SystemExit, match="no trained mib_sac model"):
         evaluate.main(["--env", ENV_ID, "-f", str(tmp_path), "--algo", "mib_sac"])
+
+
+def test_video_folder_backgrounds_use_its_test_split(two_models: list[Path], tmp_path: Path):
+    from sb3_mib.envs.videos import write_synthetic_videos
+
+    videos = tmp_path / "videos"
+    write_synthetic_videos(videos, n_videos=2, n_frames=8, size=(32, 32), n_frame_folders=1)
+    out = tmp_path / "eval"
+    argv = ["--env", ENV_ID, "-n", "1", "--noise-stds", "--video-dir", str(videos), "-o", str(out), "--no-progress"]
+    argv += [
+        "--env-kwargs",
+        "image_size:32",
+        "render_quality:'fast'",
+        "max_episode_steps:4",
+        "--model",
+        f"mib_sac={two_models[0]}",
+    ]
+    summary = evaluate.main(argv)
+    assert set(summary["mib_sac"]) == {"clean", "natural_backgrounds"}
+    report = json.loads((out / "evaluation.json").read_text())
+    assert report["conditions"][-1]["env_kwargs"] == {"background": str(videos), "background_split": "test"}
