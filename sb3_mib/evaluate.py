@@ -385,6 +385,12 @@ def evaluate_model(
     from stable_baselines3.common.evaluation import evaluate_policy
 
     env = make_vec_env(env_id, n_envs=1, seed=seed, env_kwargs=env_kwargs)
+    if env.observation_space != model.observation_space:
+        env.close()
+        raise ValueError(
+            f"the model expects observations {model.observation_space} but {env_id} with {env_kwargs} gives "
+            f"{env.observation_space}; pass the training options with --env-kwargs (e.g. image_size:48)"
+        )
 
     def callback(locals_: dict[str, Any], globals_: dict[str, Any]) -> None:
         if on_episode is not None and locals_["done"] and "episode" in locals_["info"]:
@@ -435,9 +441,12 @@ def run_evaluation(
             for condition in conditions:
                 bar.set_description(f"{run.label} {run.name} {condition.name}")
                 kwargs = {**run.env_kwargs, **(env_kwargs or {}), **condition.env_kwargs}
-                returns, lengths = evaluate_model(
-                    model, env_id, kwargs, n_episodes, seed, deterministic, lambda: bar.update(1)
-                )
+                try:
+                    returns, lengths = evaluate_model(
+                        model, env_id, kwargs, n_episodes, seed, deterministic, lambda: bar.update(1)
+                    )
+                except ValueError as error:
+                    raise ValueError(f"{run.path}: {error}") from error
                 for episode, (ret, length) in enumerate(zip(returns, lengths, strict=True)):
                     rows.append(
                         {

@@ -124,6 +124,12 @@ def test_bad_inputs(argv: list[str], message: str, tmp_path: Path):
         evaluate.main(["--env", ENV_ID, "-o", str(tmp_path), *argv])
 
 
+def test_model_and_env_options_that_do_not_match(two_models: list[Path], tmp_path: Path):
+    # Trained at 32x32; evaluated without --env-kwargs the env gives 84x84 images.
+    with pytest.raises(SystemExit, match=r"mib_seed0.zip: the model expects observations .* pass the training options"):
+        evaluate.main(["--env", ENV_ID, "--model", f"mib_sac={two_models[0]}", "-o", str(tmp_path), "--no-progress"])
+
+
 def test_unknown_task_and_empty_log_folder(tmp_path: Path):
     with pytest.raises(SystemExit, match="unknown task 'sb3_mib/HurdleWalkerWalks-v0'; did you mean"):
         evaluate.main(["--env", "sb3_mib/HurdleWalkerWalks-v0", "--model", "mib_sac=m.zip"])
