@@ -85,7 +85,7 @@ class MIBPolicy(SACPolicy):
     :param projection_hidden_dim: hidden width of the projection head l_delta (1024)
     :param normalize_images: divide images by 255 (SB3's preprocessing)
     :param optimizer_class: optimizer of the actor and the critic
-    :param optimizer_kwargs: its extra arguments
+    :param optimizer_kwargs: its extra arguments (default for Adam: ``{"fused": True}``, one kernel per step)
     :param n_critics: number of Q networks (2)
     :param share_features_extractor: must stay True: actor and critic share the MIB encoder
     :param kwargs: other :class:`SACPolicy` arguments (``use_sde``, ``log_std_init``, ...)
@@ -145,7 +145,9 @@ class MIBPolicy(SACPolicy):
             features_extractor_kwargs=features_extractor_kwargs,
             normalize_images=normalize_images,
             optimizer_class=optimizer_class,
-            optimizer_kwargs=optimizer_kwargs,
+            optimizer_kwargs={"fused": True}
+            if optimizer_kwargs is None and optimizer_class is th.optim.Adam
+            else optimizer_kwargs,
             n_critics=n_critics,
             share_features_extractor=True,
             **kwargs,

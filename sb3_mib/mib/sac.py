@@ -162,7 +162,7 @@ class SAC(SB3SAC):
             building_for_mib.reset(token)
         if not self.is_mib:
             return
-        self.mib_optimizer = th.optim.Adam(self.policy.mib_parameters(), lr=self.mib_learning_rate)
+        self.mib_optimizer = th.optim.Adam(self.policy.mib_parameters(), lr=self.mib_learning_rate, fused=True)
         if self.ent_coef_optimizer is not None and self.log_ent_coef is not None:
             # SAC-AE's temperature optimizer uses beta1 = 0.5.
             self.ent_coef_optimizer = th.optim.Adam([self.log_ent_coef], lr=self.lr_schedule(1), betas=(0.5, 0.999))
