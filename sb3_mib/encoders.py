@@ -61,7 +61,7 @@ class ConvEncoder(nn.Module):
             n_flatten = self.convs(th.zeros(1, *observation_space.shape)).shape[1]
         self.head = nn.Sequential(nn.Linear(n_flatten, feature_dim), nn.LayerNorm(feature_dim), nn.Tanh())
         # Channels-last convolutions: measured 1.35x faster MIB updates on CPU (oneDNN), neutral elsewhere.
-        self.convs.to(memory_format=th.channels_last)
+        self.convs.to(memory_format=th.channels_last)  # type: ignore[call-overload]
 
     def forward(self, image: th.Tensor) -> th.Tensor:
         # `image` is already scaled to [0, 1] by SB3's preprocess_obs.
