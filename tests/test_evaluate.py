@@ -96,8 +96,8 @@ def test_evaluate_two_models_writes_table_csv_and_json(two_models: list[Path], t
     assert (out / "evaluation.md").read_text().startswith("| method |")
 
 
-def test_same_episodes_for_every_model(two_models: list[Path]):
-    """The eval env is seeded once per (model, condition): two evaluations of one model see the same episodes."""
+def test_evaluation_is_reproducible(two_models: list[Path]):
+    """The eval env is seeded once per (model, condition): evaluating a model twice gives the same returns."""
     run = evaluate.ModelRun("MIB", "mib_sac", two_models[0])
     first = evaluate.run_evaluation(
         ENV_ID, [run], evaluate.make_conditions((), None), 2, env_kwargs=ENV_KWARGS, progress=False

@@ -84,16 +84,6 @@ def test_gradient_routing(active, expected):
     assert set(step_with_only(model, active)) == expected
 
 
-def test_actor_gradient_never_reaches_the_encoder():
-    model = filled(make_model())
-    data = model.replay_buffer.sample(BATCH)
-    joint = model.policy.extract_features(data.observations, model.policy.encoder)
-    actions, log_prob = model.actor.action_log_prob_from_features(joint.detach())
-    (log_prob.mean() - model.policy.q_values(joint.detach(), actions).mean()).backward()
-    assert all(p.grad is None for p in model.policy.encoder.parameters())
-    assert all(p.grad is not None for p in model.actor.mu.parameters())
-
-
 def test_targets_move_only_by_ema_at_their_rates():
     model = filled(make_model(tau=0.01, encoder_tau=0.05))
     policy = model.policy
@@ -249,6 +239,8 @@ def test_bad_observation_spaces_get_clear_errors(observation_space, message):
 def test_bad_arguments_get_clear_errors():
     with pytest.raises(ValueError, match="kl_coef"):
         make_model(kl_coef=-1.0)
+    with pytest.raises(ValueError, match="gSDE"):
+        make_model(use_sde=True)
     with pytest.raises(ValueError, match="Dict observation space"):
         SAC("MIBPolicy", gym.make("Pendulum-v1"))
     discrete = _SpaceEnv(spaces.Dict({"image": IMAGE, "proprio": PROPRIO}), spaces.Discrete(3))

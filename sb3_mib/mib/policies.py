@@ -118,6 +118,8 @@ class MIBPolicy(SACPolicy):
             raise ValueError(
                 f"MIBPolicy needs a Dict observation space with an image and a vector key; got {observation_space}."
             )
+        if kwargs.get("use_sde"):
+            raise ValueError("MIBPolicy does not support gSDE (use_sde=True): its actor bounds log-std as SAC-AE does.")
         if not share_features_extractor:
             raise ValueError(
                 "MIBPolicy shares one MIB encoder between actor and critic: share_features_extractor must be True."

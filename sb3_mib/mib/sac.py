@@ -19,6 +19,7 @@ from stable_baselines3 import SAC as SB3SAC
 from stable_baselines3.common.buffers import ReplayBuffer
 from stable_baselines3.common.noise import ActionNoise
 from stable_baselines3.common.policies import BasePolicy
+from stable_baselines3.common.preprocessing import preprocess_obs
 from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, Schedule
 from stable_baselines3.common.utils import polyak_update
 from stable_baselines3.sac.policies import SACPolicy
@@ -38,7 +39,8 @@ class SAC(SB3SAC):
 
     :param kl_coef: the paper's alpha, weight of the KL upper bound of I(z_t; c_t^p, c_t^i); 0 is the Non-KL ablation
     :param mib_loss: train the MIB objective; False is the Non-Loss ablation (encoders trained by the critic only)
-    :param mib_learning_rate: learning rate of the MIB optimizer (Adam; 1e-4)
+    :param mib_learning_rate: learning rate of the MIB optimizer (Adam; 1e-4, constant: SB3's ``learning_rate``
+        schedule drives the actor, the critic and the temperature only)
     :param encoder_tau: EMA rate of the target encoders and the target projection head (0.05)
     :param actor_update_interval: update the actor and the temperature every this many gradient steps (2)
     :param image_pad: random-shift padding in pixels for image keys (4; 0 turns augmentation off)
@@ -179,6 +181,9 @@ class SAC(SB3SAC):
         images = {key: random_shift(observations[key], self.image_pad) for key in self.policy.encoder.image_keys}
         return {**observations, **images}
 
+    def _preprocess(self, observations: dict[str, th.Tensor]) -> dict[str, th.Tensor]:
+        return preprocess_obs(observations, self.observation_space, self.policy.normalize_images)  # type: ignore[return-value]
+
     @staticmethod
     def _step(optimizer: th.optim.Optimizer, params: list[th.Tensor], grads: tuple[th.Tensor, ...]) -> None:
         for param, grad in zip(params, grads, strict=True):
@@ -205,12 +210,11 @@ class SAC(SB3SAC):
             ent_coef = th.exp(self.log_ent_coef.detach()) if self.log_ent_coef is not None else self.ent_coef_tensor
 
             # Joint representation j_t (Eq. "encoding"), computed once and shared by the critic and MIB losses.
-            joint = policy.extract_features(obs, policy.encoder)
+            joint = policy.encoder(self._preprocess(obs))
             with th.no_grad():
-                next_actions, next_log_prob = actor.action_log_prob_from_features(
-                    policy.extract_features(next_obs, policy.encoder)
-                )
-                next_joint_target = policy.extract_features(next_obs, policy.target_encoder)
+                next_inputs = self._preprocess(next_obs)  # scaled once for both the online and the target encoder
+                next_actions, next_log_prob = actor.action_log_prob_from_features(policy.encoder(next_inputs))
+                next_joint_target = policy.target_encoder(next_inputs)
                 next_q = policy.q_values(next_joint_target, next_actions, target=True).min(dim=1, keepdim=True).values
                 target_q = data.rewards + (1 - data.dones) * discounts * (next_q - ent_coef * next_log_prob.reshape(-1, 1))
             # SAC-AE's critic loss: the sum of both Q networks' MSE; it trains the Q networks and the encoders up to j_t.
