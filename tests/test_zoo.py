@@ -167,13 +167,8 @@ def test_continue_training_and_optimize_with_the_launcher(zoo_run: Path, tmp_pat
         env=no_hook,
     )  # fmt: skip
     assert "Best trial" in search.stdout and "kl_coef" in search.stdout, search.stderr[-3000:]
-    try:
-        import pandas  # noqa: F401
-    except ImportError:
-        # rl-zoo3 writes its report with optuna's trials_dataframe(), which needs pandas (not a dependency of either).
-        assert search.returncode == 1 and "No module named 'pandas'" in search.stderr
-    else:
-        assert search.returncode == 0, search.stderr[-3000:]
+    # The report needs pandas (optuna's trials_dataframe()), which the `zoo` extra installs.
+    assert search.returncode == 0, search.stderr[-3000:]
 
 
 def test_sampler_returns_mib_sac_arguments():
