@@ -18,7 +18,7 @@ from typing import Any
 
 import gymnasium as gym
 import numpy as np
-from stable_baselines3.common.callbacks import BaseCallback
+from stable_baselines3.common.callbacks import BaseCallback, CheckpointCallback
 from stable_baselines3.common.env_util import make_vec_env
 from stable_baselines3.common.evaluation import evaluate_policy
 from stable_baselines3.common.vec_env import VecEnv, sync_envs_normalization
@@ -219,3 +219,47 @@ class ProgressCSVCallback(BaseCallback):
             self.model.logger.output_formats.remove(self._writer)
             self._writer.close()
             self._writer = None
+
+
+class ResumableCheckpointCallback(CheckpointCallback):
+    """SB3's ``CheckpointCallback`` that also keeps the latest replay buffer where rl-zoo3 looks for it on resume.
+
+    Every ``save_freq`` calls it saves ``<save_path>/rl_model_<steps>_steps.zip`` (SB3's naming) and overwrites
+    ``<save_path>/replay_buffer.pkl``, which ``rl_zoo3.train -i <save_path>/rl_model_<steps>_steps.zip`` loads
+    beside the model. The buffer is written to a temporary file first and then renamed, so an interruption during
+    the write leaves the previous buffer intact. SB3 stores a step's transition after the callbacks run, so a
+    checkpoint at step N holds N - 1 transitions: resuming loses that one. ``save_path`` defaults to the run
+    folder (rl-zoo3's, found from the Monitor files) or the logger's folder. From rl-zoo3::
+
+        -params callback:"[{'sb3_mib.callbacks.ResumableCheckpointCallback': dict(save_freq=10000)}]"
+
+    :param save_freq: save every this many calls (agent steps per env)
+    :param save_path: folder of the checkpoints; None for the run folder
+    :param name_prefix: file name prefix of the model checkpoints
+    :param verbose: 1 prints each save
+    """
+
+    BUFFER_NAME = "replay_buffer.pkl"
+
+    def __init__(self, save_freq: int, save_path: str | None = None, name_prefix: str = "rl_model", verbose: int = 0):
+        super().__init__(save_freq, save_path or "", name_prefix=name_prefix, verbose=verbose)
+        self._save_path_given = save_path is not None
+
+    def _init_callback(self) -> None:
+        if not self._save_path_given:
+            self.save_path = monitor_folder(self.training_env) or self.model.logger.get_dir() or "."
+        super()._init_callback()
+
+    def _on_step(self) -> bool:
+        due = self.n_calls % self.save_freq == 0
+        result = super()._on_step()
+        if due and getattr(self.model, "replay_buffer", None) is not None:
+            path, partial = (
+                os.path.join(self.save_path, self.BUFFER_NAME),
+                os.path.join(self.save_path, "replay_buffer.partial.pkl"),
+            )
+            self.model.save_replay_buffer(partial)  # type: ignore[attr-defined]
+            os.replace(partial, path)
+            if self.verbose >= 1:
+                print(f"Saving replay buffer to {path}")
+        return result
