@@ -1,5 +1,8 @@
 """RL Zoo integration: register ``mib_sac`` with rl-zoo3 (algorithm, hyperparameters, Optuna sampler).
 
+The paper's baselines ``vanilla_sac`` and ``drq_sac`` (:mod:`sb3_mib.baselines`) are registered as algorithms
+with their own ``hyperparams/<algo>.yml``; only ``mib_sac`` has an Optuna sampler.
+
 rl-zoo3 has no plugin mechanism: its scripts check ``--algo`` against ``rl_zoo3.utils.ALGOS`` when they
 parse their arguments, read ``hyperparams/<algo>.yml`` from rl-zoo3's own folder and look up the Optuna
 sampler in ``rl_zoo3.hyperparams_opt.HYPERPARAMS_SAMPLER``. :func:`register` adds our entries to those
@@ -31,7 +34,11 @@ from types import ModuleType
 from typing import Any
 
 # rl-zoo3 algorithm name -> "module:attribute" of the class; resolved when rl-zoo3 is imported.
-ALGORITHMS: dict[str, str] = {"mib_sac": "sb3_mib.mib.sac:SAC"}
+ALGORITHMS: dict[str, str] = {
+    "mib_sac": "sb3_mib.mib.sac:SAC",
+    "vanilla_sac": "sb3_mib.baselines.vanilla_sac:VanillaSAC",
+    "drq_sac": "sb3_mib.baselines.drq_sac:DrQSAC",
+}
 
 # Where the YAML files are looked up, in order: an explicit folder, the copy inside an installed
 # package (wheel builds put hyperparams/ there), the repository checkout (editable installs).

@@ -1,0 +1,404 @@
+"""What the paper's concatenation baselines share: the encoders concatenated, the SAC-AE actor/critic, one train loop.
+
+The paper (Appendix "Baseline Implementation") builds Vanilla SAC, DrQ and DB the same way: SAC-AE's conv
+encoder for the image and MIB's 2-layer MLP for the proprioception, their codes CONCATENATED (no fusion MLP, no
+bottleneck) and fed to SAC-AE's actor and critic, the encoders "optimized by the critic's gradient".
+
+    c_t^i = e_i(o_t^i), c_t^p = e_p(o_t^p)      the same ConvEncoder / VectorEncoder as MIB
+    s_t   = [c_t^i, c_t^p]                      :class:`ConcatExtractor`; the actor and Q networks take s_t
+
+:class:`ConcatSAC` is :class:`sb3_mib.SAC`'s update without the MIB loss (the routing of its Non-Loss ablation:
+the critic trains the encoders, the actor sees s_t detached, targets by EMA), generalised to DrQ's averaging
+(Yarats et al. 2021, Algorithm 1): the target Q is the mean over ``target_augmentations`` (K) random shifts of
+the next observation, and the Q loss the mean over ``q_augmentations`` (M) random shifts of the observation.
+K = M = 1 is plain SAC-AE-style SAC. Both sets of augmented copies go through the encoders as one batch.
+
+One simplification shared with MIB (as DrQ-v2): the actor uses the critic's encoder, detached as a whole. SAC-AE
+and DrQ tie only the conv layers and let the actor loss train the actor's own copy of the encoder's Linear +
+LayerNorm head; here no actor gradient reaches any encoder parameter.
+"""
+
+from __future__ import annotations
+
+from collections import defaultdict
+from collections.abc import Sequence
+from typing import Any, ClassVar
+
+import torch as th
+from gymnasium import spaces
+from stable_baselines3.common.buffers import ReplayBuffer
+from stable_baselines3.common.noise import ActionNoise
+from stable_baselines3.common.policies import BasePolicy
+from stable_baselines3.common.torch_layers import BaseFeaturesExtractor
+from stable_baselines3.common.type_aliases import GymEnv, Schedule
+from stable_baselines3.common.utils import polyak_update
+from stable_baselines3.sac.policies import SACPolicy
+from torch import nn
+
+from sb3_mib.augment import random_shift
+from sb3_mib.buffers import FrameStackReplayBuffer
+from sb3_mib.encoders import ConvEncoder, VectorEncoder, _check_image_space, _check_vector_space, sac_ae_weight_init
+from sb3_mib.mib.policies import MIBActor
+from sb3_mib.mib.sac import SAC
+
+
+class ConcatExtractor(BaseFeaturesExtractor):
+    """Per-key encoders whose codes are concatenated: ``s_t = [c_t^i, c_t^p]`` (the baselines' representation).
+
+    :param observation_space: a ``spaces.Dict`` holding at least the keys named below
+    :param image_keys: keys of uint8 channel-first images, each encoded by its own :class:`~sb3_mib.encoders.ConvEncoder`
+    :param vector_keys: keys of 1-D vectors, each encoded by a :class:`~sb3_mib.encoders.VectorEncoder`
+    :param encoder_feature_dim: size of each per-modality code (50); ``features_dim`` is this times the number of keys
+    :param vector_hidden_dim: hidden width of the vector encoders (512)
+    """
+
+    def __init__(
+        self,
+        observation_space: spaces.Dict,
+        image_keys: Sequence[str] = ("image",),
+        vector_keys: Sequence[str] = ("proprio",),
+        encoder_feature_dim: int = 50,
+        vector_hidden_dim: int = 512,
+    ):
+        if not isinstance(observation_space, spaces.Dict):
+            raise ValueError(
+                f"ConcatExtractor needs a Dict observation space (e.g. {{'image', 'proprio'}}); got {observation_space}."
+            )
+        image_keys, vector_keys = tuple(image_keys), tuple(vector_keys)
+        if not image_keys and not vector_keys:
+            raise ValueError("ConcatExtractor needs at least one image key or vector key.")
+        # The same key checks as MIBExtractor, with the same messages.
+        for key in image_keys + vector_keys:
+            if key not in observation_space.spaces:
+                kind = "image_keys" if key in image_keys else "vector_keys"
+                raise ValueError(
+                    f"The observation has no key {key!r} (it has {sorted(observation_space.spaces)}). "
+                    f"Pass {kind}=(...) naming your keys, or {kind}=() to leave that modality out."
+                )
+        super().__init__(observation_space, encoder_feature_dim * (len(image_keys) + len(vector_keys)))
+        self.image_keys, self.vector_keys = image_keys, vector_keys
+        self.encoders = nn.ModuleDict()
+        for key in image_keys:
+            self.encoders[key] = ConvEncoder(_check_image_space(key, observation_space[key]), encoder_feature_dim)
+        for key in vector_keys:
+            space = _check_vector_space(key, observation_space[key])
+            self.encoders[key] = VectorEncoder(space.shape[0], encoder_feature_dim, vector_hidden_dim)
+        self.apply(sac_ae_weight_init)
+
+    def forward(self, observations: dict[str, th.Tensor]) -> th.Tensor:  # type: ignore[override]
+        """The concatenated codes ``[c_t^i, c_t^p]`` in the order image keys, then vector keys."""
+        return th.cat([encoder(observations[key]) for key, encoder in self.encoders.items()], dim=1)
+
+
+class ConcatPolicy(SACPolicy):
+    """SAC-AE's actor and critic on concatenated codes; train it with :class:`ConcatSAC` (or a subclass).
+
+    The critic (and its optimizer) owns the encoder; the actor shares it but its optimizer holds only the
+    actor's own layers, and :class:`ConcatSAC` feeds it detached features.
+
+    :param observation_space: a Dict space with the image and vector keys named in ``features_extractor_kwargs``
+    :param action_space: a Box action space
+    :param lr_schedule: learning-rate schedule of the actor and the critic (which also trains the encoders)
+    :param net_arch: hidden layers of the actor and of each Q network ([1024, 1024] as SAC-AE)
+    :param activation_fn: activation of the actor and critic MLPs
+    :param log_std_bounds: bounds of the actor's log standard deviation ((-10, 2) as SAC-AE)
+    :param features_extractor_class: the encoder class (:class:`ConcatExtractor` or a subclass)
+    :param features_extractor_kwargs: its arguments
+    :param image_keys: shortcut for ``features_extractor_kwargs["image_keys"]``
+    :param vector_keys: shortcut for ``features_extractor_kwargs["vector_keys"]``
+    :param normalize_images: divide images by 255 (SB3's preprocessing)
+    :param optimizer_class: optimizer of the actor and the critic
+    :param optimizer_kwargs: its extra arguments (default for Adam: ``{"fused": True}``, as MIBPolicy)
+    :param n_critics: number of Q networks (2)
+    :param share_features_extractor: must stay True: actor and critic share one encoder
+    :param kwargs: other :class:`SACPolicy` arguments
+    """
+
+    actor: MIBActor
+    encoder: ConcatExtractor
+
+    def __init__(
+        self,
+        observation_space: spaces.Space,
+        action_space: spaces.Box,
+        lr_schedule: Schedule,
+        net_arch: list[int] | dict[str, list[int]] | None = None,
+        activation_fn: type[nn.Module] = nn.ReLU,
+        log_std_bounds: tuple[float, float] = (-10.0, 2.0),
+        features_extractor_class: type[BaseFeaturesExtractor] = ConcatExtractor,
+        features_extractor_kwargs: dict[str, Any] | None = None,
+        image_keys: tuple[str, ...] | list[str] | None = None,
+        vector_keys: tuple[str, ...] | list[str] | None = None,
+        normalize_images: bool = True,
+        optimizer_class: type[th.optim.Optimizer] = th.optim.Adam,
+        optimizer_kwargs: dict[str, Any] | None = None,
+        n_critics: int = 2,
+        share_features_extractor: bool = True,
+        **kwargs: Any,
+    ):
+        if not isinstance(observation_space, spaces.Dict):
+            raise ValueError(
+                f"ConcatPolicy needs a Dict observation space with image and vector keys; got {observation_space}."
+            )
+        if kwargs.get("use_sde"):
+            raise ValueError("ConcatPolicy does not support gSDE (use_sde=True): its actor bounds log-std as SAC-AE does.")
+        if not share_features_extractor:
+            raise ValueError(
+                "ConcatPolicy shares one encoder between actor and critic: share_features_extractor must be True."
+            )
+        features_extractor_kwargs = dict(features_extractor_kwargs or {})
+        if image_keys is not None:
+            features_extractor_kwargs["image_keys"] = tuple(image_keys)
+        if vector_keys is not None:
+            features_extractor_kwargs["vector_keys"] = tuple(vector_keys)
+        self.log_std_bounds = (float(log_std_bounds[0]), float(log_std_bounds[1]))
+        super().__init__(
+            observation_space,
+            action_space,
+            lr_schedule,
+            net_arch=[1024, 1024] if net_arch is None else net_arch,
+            activation_fn=activation_fn,
+            features_extractor_class=features_extractor_class,
+            features_extractor_kwargs=features_extractor_kwargs,
+            normalize_images=normalize_images,
+            optimizer_class=optimizer_class,
+            optimizer_kwargs={"fused": True}
+            if optimizer_kwargs is None and optimizer_class is th.optim.Adam
+            else optimizer_kwargs,
+            n_critics=n_critics,
+            share_features_extractor=True,
+            **kwargs,
+        )
+
+    def _build(self, lr_schedule: Schedule) -> None:
+        self.actor = self.make_actor()
+        self.encoder = self.actor.features_extractor  # type: ignore[assignment]
+        # The actor sees the features detached: its optimizer holds the actor's own layers only.
+        actor_parameters = [p for n, p in self.actor.named_parameters() if not n.startswith("features_extractor.")]
+        self.actor.optimizer = self.optimizer_class(actor_parameters, lr=lr_schedule(1), **self.optimizer_kwargs)  # type: ignore[call-arg]
+        # The critic loss trains the Q networks and the encoder (SAC-AE).
+        self.critic = self.make_critic(features_extractor=self.encoder)
+        self.critic.optimizer = self.optimizer_class(self.critic.parameters(), lr=lr_schedule(1), **self.optimizer_kwargs)  # type: ignore[call-arg]
+        # The critic target holds its own copy of the encoder: the target encoder, moved by EMA.
+        self.critic_target = self.make_critic(features_extractor=None)
+        self.critic_target.load_state_dict(self.critic.state_dict())
+        self.critic_target.set_training_mode(False)
+        self.critic_target.requires_grad_(False)
+
+    def make_actor(self, features_extractor: Any = None) -> MIBActor:
+        actor_kwargs = self._update_features_extractor(self.actor_kwargs, features_extractor)
+        return MIBActor(**actor_kwargs, log_std_bounds=self.log_std_bounds).to(self.device)
+
+    def _get_constructor_parameters(self) -> dict[str, Any]:
+        data = super()._get_constructor_parameters()
+        data["log_std_bounds"] = self.log_std_bounds
+        return data
+
+    @property
+    def target_encoder(self) -> ConcatExtractor:
+        """The EMA copy of the encoder, used on next observations."""
+        return self.critic_target.features_extractor  # type: ignore[return-value]
+
+    def q_values(self, features: th.Tensor, actions: th.Tensor, target: bool = False) -> th.Tensor:
+        """``[B, n_critics]`` Q-values of given features (online or target Q networks)."""
+        critic = self.critic_target if target else self.critic
+        q_input = th.cat([features, actions], dim=1)
+        return th.cat([q_net(q_input) for q_net in critic.q_networks], dim=1)
+
+
+def _repeat(tensor: th.Tensor, copies: int) -> th.Tensor:
+    return tensor if copies == 1 else tensor.repeat(copies, *([1] * (tensor.dim() - 1)))
+
+
+class ConcatSAC(SAC):
+    """SAC-AE-style SAC on :class:`ConcatPolicy`, with DrQ's K/M averaging as an option (no auxiliary loss).
+
+    Defaults are the paper's SAC settings (those of :class:`sb3_mib.SAC`); the MIB arguments (``kl_coef``, ...)
+    do not exist here.
+
+    :param target_augmentations: K, the number of random shifts of the next observation whose targets are averaged
+    :param q_augmentations: M, the number of random shifts of the observation whose Q losses are averaged
+    :param image_pad: random-shift padding in pixels for image keys (0 turns augmentation off)
+    :param encoder_tau: EMA rate of the target encoder
+    :param actor_update_interval: update the actor and the temperature every this many gradient steps
+
+    The other arguments are :class:`stable_baselines3.SAC`'s.
+    """
+
+    policy_aliases: ClassVar[dict[str, type[BasePolicy]]] = {"ConcatPolicy": ConcatPolicy}
+    policy: ConcatPolicy  # type: ignore[assignment]
+    # Adam betas of the temperature: SAC-AE's (beta1 = 0.5); DrQ keeps Adam's defaults.
+    temperature_betas: ClassVar[tuple[float, float]] = (0.5, 0.999)
+
+    def __init__(
+        self,
+        policy: str | type[ConcatPolicy],
+        env: GymEnv | str,
+        learning_rate: float | Schedule = 1e-3,
+        buffer_size: int = 100_000,
+        learning_starts: int = 1000,
+        batch_size: int = 128,
+        tau: float = 0.01,
+        gamma: float = 0.99,
+        train_freq: int | tuple[int, str] = 1,
+        gradient_steps: int = 1,
+        action_noise: ActionNoise | None = None,
+        replay_buffer_class: type[ReplayBuffer] | None = None,
+        replay_buffer_kwargs: dict[str, Any] | None = None,
+        optimize_memory_usage: bool = False,
+        n_steps: int = 1,
+        ent_coef: str | float = "auto_0.1",
+        target_update_interval: int = 2,
+        target_entropy: str | float = "auto",
+        stats_window_size: int = 100,
+        tensorboard_log: str | None = None,
+        policy_kwargs: dict[str, Any] | None = None,
+        verbose: int = 0,
+        seed: int | None = None,
+        device: th.device | str = "auto",
+        encoder_tau: float = 0.05,
+        actor_update_interval: int = 2,
+        image_pad: int = 0,
+        target_augmentations: int = 1,
+        q_augmentations: int = 1,
+        _init_setup_model: bool = True,
+    ):
+        if target_augmentations < 1 or q_augmentations < 1:
+            raise ValueError(
+                "target_augmentations (K) and q_augmentations (M) must be >= 1, "
+                f"got {target_augmentations} and {q_augmentations}."
+            )
+        self.target_augmentations = target_augmentations
+        self.q_augmentations = q_augmentations
+        super().__init__(
+            policy,
+            env,
+            learning_rate=learning_rate,
+            buffer_size=buffer_size,
+            learning_starts=learning_starts,
+            batch_size=batch_size,
+            tau=tau,
+            gamma=gamma,
+            train_freq=train_freq,
+            gradient_steps=gradient_steps,
+            action_noise=action_noise,
+            replay_buffer_class=replay_buffer_class,
+            replay_buffer_kwargs=replay_buffer_kwargs,
+            optimize_memory_usage=optimize_memory_usage,
+            n_steps=n_steps,
+            ent_coef=ent_coef,
+            target_update_interval=target_update_interval,
+            target_entropy=target_entropy,
+            stats_window_size=stats_window_size,
+            tensorboard_log=tensorboard_log,
+            policy_kwargs=policy_kwargs,
+            verbose=verbose,
+            seed=seed,
+            device=device,
+            mib_loss=False,
+            encoder_tau=encoder_tau,
+            actor_update_interval=actor_update_interval,
+            image_pad=image_pad,
+            _init_setup_model=False,
+        )
+        if _init_setup_model:
+            self._setup_model()
+
+    def _choose_replay_buffer(self) -> None:
+        """Store each frame once (FrameStackReplayBuffer) when the env says how it stacks its frames, as MIB does."""
+        if self.replay_buffer_class is not None or self.env is None or not issubclass(self.policy_class, ConcatPolicy):
+            return
+        try:
+            frame_stacks = self.env.get_attr("frame_stack")
+        except AttributeError:
+            return
+        self.replay_buffer_class = FrameStackReplayBuffer
+        self.replay_buffer_kwargs = {"frame_stack": int(frame_stacks[0]), **self.replay_buffer_kwargs}
+
+    def _setup_model(self) -> None:
+        super()._setup_model()  # SB3's setup (sb3_mib.SAC adds nothing for a non-MIB policy)
+        if not isinstance(self.policy, ConcatPolicy):
+            raise ValueError(
+                f"{type(self).__name__} trains a ConcatPolicy (policy='ConcatPolicy'); got {type(self.policy).__name__}."
+            )
+        if self.ent_coef_optimizer is not None and self.log_ent_coef is not None:
+            self.ent_coef_optimizer = th.optim.Adam([self.log_ent_coef], lr=self.lr_schedule(1), betas=self.temperature_betas)
+        policy = self.policy
+        self._q_params = [p for q in policy.critic.q_networks for p in q.parameters()]
+        self._q_target_params = [p for q in policy.critic_target.q_networks for p in q.parameters()]
+        self._encoder_params = list(policy.encoder.parameters())
+        self._encoder_target_params = list(policy.target_encoder.parameters())
+        self._critic_params = [p for group in policy.critic.optimizer.param_groups for p in group["params"]]
+        self._actor_params = [p for group in policy.actor.optimizer.param_groups for p in group["params"]]
+
+    def _augmented(self, observations: dict[str, th.Tensor], copies: int) -> dict[str, th.Tensor]:
+        """``copies`` independently random-shifted copies of the batch, stacked along the batch axis, then scaled."""
+        stacked = {key: _repeat(value, copies) for key, value in observations.items()}
+        for key in self.policy.encoder.image_keys:
+            stacked[key] = random_shift(stacked[key], self.image_pad)
+        return self._preprocess(stacked)
+
+    def _target_q(
+        self,
+        next_inputs: dict[str, th.Tensor],
+        rewards: th.Tensor,
+        dones: th.Tensor,
+        discounts: th.Tensor | float,
+        ent_coef: th.Tensor,
+    ) -> th.Tensor:
+        """The soft TD target averaged over the K augmented copies in ``next_inputs`` (DrQ's Eq. for y); ``[B, 1]``."""
+        policy = self.policy
+        with th.no_grad():
+            next_actions, next_log_prob = policy.actor.action_log_prob_from_features(policy.encoder(next_inputs))
+            next_q = (
+                policy.q_values(policy.target_encoder(next_inputs), next_actions, target=True).min(dim=1, keepdim=True).values
+            )
+            next_v = (next_q - ent_coef * next_log_prob.reshape(-1, 1)).view(self.target_augmentations, -1, 1).mean(dim=0)
+            return rewards + (1 - dones) * discounts * next_v
+
+    def train(self, gradient_steps: int, batch_size: int = 64) -> None:
+        policy = self.policy
+        policy.set_training_mode(True)
+        optimizers: list[th.optim.Optimizer] = [policy.actor.optimizer, policy.critic.optimizer]
+        if self.ent_coef_optimizer is not None:
+            optimizers.append(self.ent_coef_optimizer)
+        self._update_learning_rate(optimizers)
+        metrics: dict[str, list[th.Tensor]] = defaultdict(list)
+        n_q = self.q_augmentations
+
+        for gradient_step in range(gradient_steps):
+            step = self._n_updates + gradient_step
+            data = self.replay_buffer.sample(batch_size, env=self._vec_normalize_env)  # type: ignore[union-attr]
+            discounts = data.discounts if data.discounts is not None else self.gamma
+            ent_coef = th.exp(self.log_ent_coef.detach()) if self.log_ent_coef is not None else self.ent_coef_tensor
+
+            next_inputs = self._augmented(data.next_observations, self.target_augmentations)  # type: ignore[arg-type]
+            target_q = self._target_q(next_inputs, data.rewards, data.dones, discounts, ent_coef)
+            # M augmented copies of the observation in one batch; the first copy also feeds the actor.
+            features = policy.encoder(self._augmented(data.observations, n_q))  # type: ignore[arg-type]
+            current_q = policy.q_values(features, _repeat(data.actions, n_q))
+            # SAC-AE's critic loss (sum over the Q networks of their MSE), averaged over the M copies (DrQ).
+            critic_loss = (current_q - _repeat(target_q, n_q)).pow(2).mean(dim=0).sum()
+            metrics["critic_loss"].append(critic_loss.detach())
+            first = features[: data.actions.shape[0]]
+
+            self._step(policy.critic.optimizer, self._critic_params, th.autograd.grad(critic_loss, self._critic_params))
+
+            # Actor and temperature on the detached features (the actor never trains the encoder).
+            if step % self.actor_update_interval == 0:
+                self._update_actor_and_temperature(first.detach(), ent_coef, metrics)
+
+            if step % self.target_update_interval == 0:
+                polyak_update(self._q_params, self._q_target_params, self.tau)
+                polyak_update(self._encoder_params, self._encoder_target_params, self.encoder_tau)
+
+        self._n_updates += gradient_steps
+        self.logger.record("train/n_updates", self._n_updates, exclude="tensorboard")
+        names = list(metrics)
+        means = th.stack([th.stack(metrics[name]).float().mean() for name in names]).cpu().numpy()
+        for name, value in zip(names, means, strict=True):
+            self.logger.record(f"train/{name}", float(value))
+
+    def _excluded_save_params(self) -> list[str]:
+        # The MIB arguments sb3_mib.SAC sets are meaningless here; __init__ sets them again on load.
+        return [*super()._excluded_save_params(), "kl_coef", "mib_learning_rate"]

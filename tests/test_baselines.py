@@ -1,0 +1,283 @@
+"""The paper's baselines (Vanilla SAC, DrQ) and the registry of contenders: training, save/load, routing, averaging."""
+
+from __future__ import annotations
+
+import copy
+
+import numpy as np
+import pytest
+import torch as th
+import yaml
+from conftest import TINY_POLICY_KWARGS, TinyMultimodalEnv
+
+from sb3_mib import SAC
+from sb3_mib.baselines import CONTENDERS, ConcatExtractor, ConcatPolicy, ConcatSAC, DrQSAC, VanillaSAC, make
+from sb3_mib.baselines import common as baselines_common
+from sb3_mib.baselines.registry import contender_kwargs
+from sb3_mib.buffers import FrameStackReplayBuffer
+
+BATCH = 32
+BASELINES = ["vanilla_sac", "drq_sac"]
+TINY_CONCAT_POLICY_KWARGS = {
+    "net_arch": [32, 32],
+    "features_extractor_kwargs": {"encoder_feature_dim": 8, "vector_hidden_dim": 32},
+}
+
+
+@pytest.fixture(autouse=True)
+def one_thread():
+    threads = th.get_num_threads()
+    th.set_num_threads(1)
+    yield
+    th.set_num_threads(threads)
+
+
+def tiny_policy_kwargs(name: str) -> dict:
+    mib = CONTENDERS[name].algorithm is SAC
+    return copy.deepcopy(TINY_POLICY_KWARGS if mib else TINY_CONCAT_POLICY_KWARGS)
+
+
+class NoisyImageEnv(TinyMultimodalEnv):
+    """TinyMultimodalEnv with noise frames: every pixel matters, so each random shift changes the encoder's output."""
+
+    def _frame(self) -> np.ndarray:
+        return self.np_random.integers(0, 256, (3, self.size, self.size), dtype=np.uint8)
+
+
+def make_tiny(name: str, learning_starts: int = 100, env: TinyMultimodalEnv | None = None, **kwargs) -> ConcatSAC | SAC:
+    kwargs.setdefault("policy_kwargs", tiny_policy_kwargs(name))
+    env = env or TinyMultimodalEnv()
+    return make(name, env, learning_starts=learning_starts, batch_size=BATCH, seed=0, **kwargs)  # type: ignore[return-value]
+
+
+def filled(model):
+    model.learn(model.learning_starts)
+    return model
+
+
+def parts(policy: ConcatPolicy) -> dict[str, th.nn.Module]:
+    return {
+        "image_encoder": policy.encoder.encoders["image"],
+        "proprio_encoder": policy.encoder.encoders["proprio"],
+        "actor": th.nn.ModuleList([policy.actor.latent_pi, policy.actor.mu, policy.actor.log_std]),
+        "q_networks": th.nn.ModuleList(policy.critic.q_networks),
+    }
+
+
+def moved_parts(model: ConcatSAC, gradient_steps: int = 1) -> set[str]:
+    before = {name: [p.detach().clone() for p in module.parameters()] for name, module in parts(model.policy).items()}
+    model.train(gradient_steps=gradient_steps, batch_size=BATCH)
+    return {
+        name
+        for name, module in parts(model.policy).items()
+        if any(not th.equal(a, b) for a, b in zip(before[name], module.parameters(), strict=True))
+    }
+
+
+@pytest.mark.parametrize("name", BASELINES)
+def test_baseline_trains_saves_and_loads(name, tmp_path):
+    model = make_tiny(name)
+    initial = [p.detach().clone() for p in model.policy.parameters()]
+    model.learn(300)
+    assert isinstance(model.replay_buffer, FrameStackReplayBuffer)  # the frame-once buffer, as MIB
+    assert model._n_updates == 200
+    assert any(not th.equal(a, b) for a, b in zip(initial, model.policy.parameters(), strict=True))
+    values = model.logger.name_to_value
+    assert {"train/critic_loss", "train/actor_loss", "train/ent_coef"} <= set(values)
+    assert np.isfinite(values["train/critic_loss"])
+
+    model.save(tmp_path / "model.zip")
+    loaded = type(model).load(tmp_path / "model.zip", env=TinyMultimodalEnv())
+    assert type(loaded) is type(model) and isinstance(loaded.policy, ConcatPolicy)
+    for attribute in ("image_pad", "target_augmentations", "q_augmentations", "encoder_tau", "tau"):
+        assert getattr(loaded, attribute) == getattr(model, attribute)
+    for a, b in zip(model.policy.state_dict().values(), loaded.policy.state_dict().values(), strict=True):
+        assert th.equal(a, b)
+    obs = model.replay_buffer.sample(8).observations
+    obs_np = {key: value.cpu().numpy() for key, value in obs.items()}
+    assert np.array_equal(model.predict(obs_np, deterministic=True)[0], loaded.predict(obs_np, deterministic=True)[0])
+    loaded.learn(20)  # training resumes from the loaded optimizers
+
+
+@pytest.mark.parametrize("name", BASELINES)
+@pytest.mark.parametrize(
+    "active, expected",
+    [("actor", {"actor"}), ("critic", {"image_encoder", "proprio_encoder", "q_networks"})],
+)
+def test_gradient_routing_critic_trains_encoders_actor_is_detached(name, active, expected):
+    model = filled(make_tiny(name))
+    for optimizer_name, optimizer in {"actor": model.actor.optimizer, "critic": model.critic.optimizer}.items():
+        for group in optimizer.param_groups:
+            group["lr"] = 1e-3 if optimizer_name == active else 0.0
+    model._update_learning_rate = lambda optimizers: None  # keep the learning rates set above
+    assert moved_parts(model) == expected
+    # The actor's optimizer never holds an encoder parameter.
+    encoder_ids = {id(p) for p in model.policy.encoder.parameters()}
+    assert not encoder_ids & {id(p) for group in model.actor.optimizer.param_groups for p in group["params"]}
+
+
+@pytest.mark.parametrize("name", BASELINES)
+def test_features_are_the_concatenated_codes(name):
+    model = make_tiny(name)
+    encoder = model.policy.encoder
+    assert isinstance(encoder, ConcatExtractor) and encoder.features_dim == 2 * 8
+    assert not hasattr(encoder, "fusion") and not hasattr(encoder, "stochastic")
+    assert model.policy.target_encoder is not encoder
+    obs = {"image": th.randint(0, 256, (4, 9, 16, 16)).float() / 255, "proprio": th.randn(4, 4)}
+    expected = th.cat([encoder.encoders["image"](obs["image"]), encoder.encoders["proprio"](obs["proprio"])], dim=1)
+    assert th.equal(encoder(obs), expected)
+
+
+@pytest.mark.parametrize("name, pad, copies", [("vanilla_sac", 0, (1, 1)), ("drq_sac", 4, (2, 2))])
+def test_random_shift_gets_k_and_m_copies_of_the_batch(name, pad, copies, monkeypatch):
+    model = filled(make_tiny(name))
+    calls: list[tuple[int, int]] = []
+    shift = baselines_common.random_shift
+
+    def spy(images, pad=4, generator=None):
+        calls.append((images.shape[0], pad))
+        return shift(images, pad, generator)
+
+    monkeypatch.setattr(baselines_common, "random_shift", spy)
+    model.train(gradient_steps=3, batch_size=BATCH)
+    k, m = copies
+    # Per gradient step (one image key): K copies of the next observations, then M copies of the observations.
+    assert calls == [(k * BATCH, pad), (m * BATCH, pad)] * 3
+
+
+def test_drq_target_is_the_mean_over_k_augmented_next_observations():
+    model = filled(make_tiny("drq_sac", env=NoisyImageEnv()))
+    policy = model.policy
+    # A deterministic stand-in for the actor's sample, so that each copy's target can be recomputed alone.
+    policy.actor.action_log_prob_from_features = lambda features: (th.tanh(features[:, :2]), features.sum(dim=1))
+    data = model.replay_buffer.sample(BATCH)
+    ent_coef = th.tensor(0.3)
+    next_inputs = model._augmented(data.next_observations, copies=2)
+    target = model._target_q(next_inputs, data.rewards, data.dones, model.gamma, ent_coef)
+    per_copy = []
+    for k in range(2):
+        one = {key: value[k * BATCH : (k + 1) * BATCH] for key, value in next_inputs.items()}
+        actions, log_prob = policy.actor.action_log_prob_from_features(policy.encoder(one))
+        next_q = policy.q_values(policy.target_encoder(one), actions, target=True).min(dim=1, keepdim=True).values
+        per_copy.append(data.rewards + (1 - data.dones) * model.gamma * (next_q - ent_coef * log_prob.reshape(-1, 1)))
+    assert target.shape == (BATCH, 1) and not target.requires_grad
+    assert th.allclose(target, (per_copy[0] + per_copy[1]) / 2, atol=1e-6)
+    assert not th.allclose(per_copy[0], per_copy[1])  # the two shifts differ, so the mean is not one copy's target
+
+
+def _copy_shift(images, pad=4, generator=None):
+    """A deterministic stand-in for random_shift: copy c of the stacked batch is rolled by c + 1 pixels."""
+    copies = images.reshape(-1, BATCH, *images.shape[1:])
+    return th.cat([th.roll(copy_, shifts=c + 1, dims=-1) for c, copy_ in enumerate(copies)])
+
+
+def test_drq_critic_loss_is_the_mean_over_m_augmented_q_losses(monkeypatch):
+    model = filled(make_tiny("drq_sac", env=NoisyImageEnv()))
+    policy = model.policy
+    monkeypatch.setattr(baselines_common, "random_shift", _copy_shift)
+    policy.actor.action_log_prob_from_features = lambda features: (th.tanh(features[:, :2]), features.sum(dim=1))
+    ent_coef = th.exp(model.log_ent_coef.detach())
+    np.random.seed(5)
+    data = model.replay_buffer.sample(BATCH)
+    with th.no_grad():
+        target = model._target_q(model._augmented(data.next_observations, 2), data.rewards, data.dones, model.gamma, ent_coef)
+        losses = []
+        for m in range(2):
+            shifted = {**data.observations, "image": th.roll(data.observations["image"], shifts=m + 1, dims=-1)}
+            q = policy.q_values(policy.encoder(model._preprocess(shifted)), data.actions)
+            losses.append((q - target).pow(2).mean(dim=0).sum())  # SAC-AE: the sum of both Q networks' MSE
+    monkeypatch.setattr(model, "_update_actor_and_temperature", lambda *args: None)  # the stand-in actor has no parameters
+    np.random.seed(5)  # the same minibatch inside train()
+    model.train(gradient_steps=1, batch_size=BATCH)
+    assert model.logger.name_to_value["train/critic_loss"] == pytest.approx(float((losses[0] + losses[1]) / 2), rel=1e-5)
+    assert float(losses[0]) != pytest.approx(float(losses[1]), rel=1e-3)  # the copies differ
+
+
+def test_drq_targets_move_by_ema_at_drqs_single_rate():
+    model = filled(make_tiny("drq_sac"))
+    policy = model.policy
+    assert model.encoder_tau == model.tau == 0.01
+    assert model.ent_coef_optimizer.defaults["betas"] == (0.9, 0.999)
+    target_before = [p.clone() for p in policy.target_encoder.parameters()]
+    model.train(gradient_steps=1, batch_size=BATCH)  # step 0: targets update
+    for before, online, after in zip(
+        target_before, policy.encoder.parameters(), policy.target_encoder.parameters(), strict=True
+    ):
+        assert th.allclose(after, 0.99 * before + 0.01 * online, atol=1e-6)
+    assert all(not p.requires_grad for p in policy.critic_target.parameters())
+
+
+def test_registry_names_reach_the_right_switches():
+    assert set(CONTENDERS) >= {"mib", "mib_non_kl", "mib_non_loss", "mib_non_img", "mib_non_prop", "vanilla_sac", "drq_sac"}
+    models = {name: make_tiny(name) for name in CONTENDERS}
+    for name in ("mib", "mib_non_kl", "mib_non_loss", "mib_non_img", "mib_non_prop"):
+        assert type(models[name]) is SAC and models[name].is_mib, name
+    assert (models["mib"].kl_coef, models["mib"].mib_loss) == (1e-4, True)
+    assert (models["mib_non_kl"].kl_coef, models["mib_non_kl"].mib_loss) == (0.0, True)
+    assert models["mib_non_loss"].mib_loss is False
+    assert set(models["mib"].policy.encoder.encoders) == {"image", "proprio"}
+    assert set(models["mib_non_img"].policy.encoder.encoders) == {"proprio"}
+    assert set(models["mib_non_prop"].policy.encoder.encoders) == {"image"}
+    vanilla, shifted, drq = models["vanilla_sac"], models["vanilla_sac_shift"], models["drq_sac"]
+    assert type(vanilla) is VanillaSAC and type(shifted) is VanillaSAC and type(drq) is DrQSAC
+    assert (vanilla.image_pad, vanilla.target_augmentations, vanilla.q_augmentations, vanilla.encoder_tau) == (0, 1, 1, 0.05)
+    assert (shifted.image_pad, shifted.target_augmentations, shifted.q_augmentations) == (4, 1, 1)
+    assert (drq.image_pad, drq.target_augmentations, drq.q_augmentations, drq.encoder_tau) == (4, 2, 2, 0.01)
+    assert {CONTENDERS[name].zoo_algo for name in CONTENDERS} == {"mib_sac", "vanilla_sac", "drq_sac"}
+
+
+def test_registry_merges_shared_kwargs_and_refuses_to_undo_a_switch():
+    algorithm, kwargs = contender_kwargs("mib_non_img", policy_kwargs={"net_arch": [8]}, seed=3)
+    assert algorithm is SAC
+    assert kwargs == {"policy": "MIBPolicy", "policy_kwargs": {"net_arch": [8], "image_keys": ()}, "seed": 3}
+    assert CONTENDERS["mib_non_img"].kwargs["policy_kwargs"] == {"image_keys": ()}  # the registry entry is untouched
+    with pytest.raises(ValueError, match="mib_non_kl"):
+        contender_kwargs("mib_non_kl", kl_coef=1e-4)
+    with pytest.raises(KeyError, match="known"):
+        contender_kwargs("mib_non_klx")
+
+
+def test_bad_arguments_get_clear_errors():
+    with pytest.raises(ValueError, match="target_augmentations"):
+        make_tiny("drq_sac", target_augmentations=0)
+    with pytest.raises(ValueError, match="Dict observation space"):
+        VanillaSAC("ConcatPolicy", "Pendulum-v1")
+    with pytest.raises(ValueError, match="no key 'touch'"):
+        make_tiny("vanilla_sac", policy_kwargs={"net_arch": [8], "vector_keys": ("proprio", "touch")})
+    with pytest.raises(ValueError, match="must be a 3-D Box"):
+        make_tiny("drq_sac", policy_kwargs={"net_arch": [8], "image_keys": ("proprio",), "vector_keys": ()})
+
+
+@pytest.mark.parametrize("algo, algorithm", [("vanilla_sac", VanillaSAC), ("drq_sac", DrQSAC)])
+def test_zoo_registration_and_yaml(algo, algorithm):
+    from rl_zoo3.utils import ALGOS
+
+    from sb3_mib.zoo import hyperparams_path, register
+
+    register()
+    assert ALGOS[algo] is algorithm
+    config = yaml.safe_load(hyperparams_path(algo).read_text())
+    # (batch size, action repeat, budget in ENVIRONMENT steps), as mib_sac.yml (SPEC sections 1 and 3).
+    expected = {
+        "sb3_mib/HurdleWalkerWalk-v0": (128, 2, 500_000),
+        "sb3_mib/HurdleWalkerRun-v0": (128, 2, 1_000_000),
+        "sb3_mib/HurdleCheetahRun-v0": (512, 4, 1_000_000),
+        "sb3_mib/AntEmpty-v0": (512, 2, 500_000),
+    }
+    mib = yaml.safe_load(hyperparams_path("mib_sac").read_text())
+    assert {key for key in config if "/" in key} == {key for key in mib if "/" in key}  # the same env ids
+    for env_id, (batch_size, action_repeat, env_steps) in expected.items():
+        params = config[env_id]
+        assert (params["batch_size"], params["env_kwargs"]["action_repeat"]) == (batch_size, action_repeat)
+        assert params["n_timesteps"] * action_repeat == env_steps
+        assert params["policy"] == "ConcatPolicy"
+        shared = {"buffer_size": 100_000, "learning_starts": 1000, "learning_rate": 1e-3, "tau": 0.01, "gamma": 0.99}
+        assert {key: params[key] for key in shared} == shared
+    # The YAML's arguments build the algorithm with the defaults it documents.
+    params = dict(config["sb3_mib/HurdleWalkerWalk-v0"])
+    for key in ("n_timesteps", "env_kwargs", "callback"):
+        params.pop(key)
+    model = algorithm(env=TinyMultimodalEnv(), **{**params, "buffer_size": 100, "policy_kwargs": TINY_CONCAT_POLICY_KWARGS})
+    default = algorithm("ConcatPolicy", TinyMultimodalEnv(), buffer_size=100, policy_kwargs=TINY_CONCAT_POLICY_KWARGS)
+    for key in ("image_pad", "target_augmentations", "q_augmentations", "encoder_tau", "tau", "batch_size", "learning_starts"):
+        assert getattr(model, key) == getattr(default, key), key
