@@ -1,6 +1,6 @@
 """RL Zoo integration: register ``mib_sac`` with rl-zoo3 (algorithm, hyperparameters, Optuna sampler).
 
-The paper's baselines ``vanilla_sac`` and ``drq_sac`` (:mod:`sb3_mib.baselines`) are registered as algorithms
+The paper's baselines ``vanilla_sac``, ``drq_sac`` and ``db_sac`` (:mod:`sb3_mib.baselines`) are registered as algorithms
 with their own ``hyperparams/<algo>.yml``; only ``mib_sac`` has an Optuna sampler.
 
 rl-zoo3 has no plugin mechanism: its scripts check ``--algo`` against ``rl_zoo3.utils.ALGOS`` when they
@@ -38,6 +38,7 @@ ALGORITHMS: dict[str, str] = {
     "mib_sac": "sb3_mib.mib.sac:SAC",
     "vanilla_sac": "sb3_mib.baselines.vanilla_sac:VanillaSAC",
     "drq_sac": "sb3_mib.baselines.drq_sac:DrQSAC",
+    "db_sac": "sb3_mib.baselines.db_sac:DBSAC",
 }
 
 # Where the YAML files are looked up, in order: an explicit folder, the copy inside an installed

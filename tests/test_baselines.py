@@ -11,13 +11,13 @@ import yaml
 from conftest import TINY_POLICY_KWARGS, TinyMultimodalEnv
 
 from sb3_mib import SAC
-from sb3_mib.baselines import CONTENDERS, ConcatExtractor, ConcatPolicy, ConcatSAC, DrQSAC, VanillaSAC, make
+from sb3_mib.baselines import CONTENDERS, DBSAC, ConcatExtractor, ConcatPolicy, ConcatSAC, DBPolicy, DrQSAC, VanillaSAC, make
 from sb3_mib.baselines import common as baselines_common
 from sb3_mib.baselines.registry import contender_kwargs
 from sb3_mib.buffers import FrameStackReplayBuffer
 
 BATCH = 32
-BASELINES = ["vanilla_sac", "drq_sac"]
+BASELINES = ["vanilla_sac", "drq_sac", "db_sac"]
 TINY_CONCAT_POLICY_KWARGS = {
     "net_arch": [32, 32],
     "features_extractor_kwargs": {"encoder_feature_dim": 8, "vector_hidden_dim": 32},
@@ -32,9 +32,13 @@ def one_thread():
     th.set_num_threads(threads)
 
 
+TINY_DB_POLICY_KWARGS = {**TINY_CONCAT_POLICY_KWARGS, "latent_dim": 8, "db_hidden_dim": 32, "projection_dim": 8}
+
+
 def tiny_policy_kwargs(name: str) -> dict:
-    mib = CONTENDERS[name].algorithm is SAC
-    return copy.deepcopy(TINY_POLICY_KWARGS if mib else TINY_CONCAT_POLICY_KWARGS)
+    if CONTENDERS[name].algorithm is SAC:
+        return copy.deepcopy(TINY_POLICY_KWARGS)
+    return copy.deepcopy(TINY_DB_POLICY_KWARGS if name == "db_sac" else TINY_CONCAT_POLICY_KWARGS)
 
 
 class NoisyImageEnv(TinyMultimodalEnv):
@@ -56,12 +60,18 @@ def filled(model):
 
 
 def parts(policy: ConcatPolicy) -> dict[str, th.nn.Module]:
-    return {
+    modules = {
         "image_encoder": policy.encoder.encoders["image"],
         "proprio_encoder": policy.encoder.encoders["proprio"],
         "actor": th.nn.ModuleList([policy.actor.latent_pi, policy.actor.mu, policy.actor.log_std]),
         "q_networks": th.nn.ModuleList(policy.critic.q_networks),
     }
+    if isinstance(policy, DBPolicy):
+        modules["db_heads"] = th.nn.ParameterList(
+            [*policy.transition.parameters(), *policy.generative.parameters(), policy.generative_std, policy.score_weight]
+        )
+        modules["projection_head"] = policy.projection_head
+    return modules
 
 
 def moved_parts(model: ConcatSAC, gradient_steps: int = 1) -> set[str]:
@@ -99,18 +109,25 @@ def test_baseline_trains_saves_and_loads(name, tmp_path):
     loaded.learn(20)  # training resumes from the loaded optimizers
 
 
-@pytest.mark.parametrize("name", BASELINES)
 @pytest.mark.parametrize(
-    "active, expected",
-    [("actor", {"actor"}), ("critic", {"image_encoder", "proprio_encoder", "q_networks"})],
+    "name, active, expected",
+    [
+        *[(name, "actor", {"actor"}) for name in BASELINES],
+        *[(name, "critic", {"image_encoder", "proprio_encoder", "q_networks"}) for name in BASELINES],
+        ("db_sac", "auxiliary", {"image_encoder", "proprio_encoder", "db_heads", "projection_head"}),
+    ],
 )
 def test_gradient_routing_critic_trains_encoders_actor_is_detached(name, active, expected):
     model = filled(make_tiny(name))
-    for optimizer_name, optimizer in {"actor": model.actor.optimizer, "critic": model.critic.optimizer}.items():
+    optimizers = {"actor": model.actor.optimizer, "critic": model.critic.optimizer}
+    if model.auxiliary_optimizer is not None:
+        optimizers["auxiliary"] = model.auxiliary_optimizer
+    for optimizer_name, optimizer in optimizers.items():
         for group in optimizer.param_groups:
             group["lr"] = 1e-3 if optimizer_name == active else 0.0
     model._update_learning_rate = lambda optimizers: None  # keep the learning rates set above
-    assert moved_parts(model) == expected
+    moved = moved_parts(model)
+    assert moved == expected
     # The actor's optimizer never holds an encoder parameter.
     encoder_ids = {id(p) for p in model.policy.encoder.parameters()}
     assert not encoder_ids & {id(p) for group in model.actor.optimizer.param_groups for p in group["params"]}
@@ -122,13 +139,14 @@ def test_features_are_the_concatenated_codes(name):
     encoder = model.policy.encoder
     assert isinstance(encoder, ConcatExtractor) and encoder.features_dim == 2 * 8
     assert not hasattr(encoder, "fusion") and not hasattr(encoder, "stochastic")
+    assert model.policy.actor.latent_pi[0].in_features == 16  # the actor takes the concatenated codes
     assert model.policy.target_encoder is not encoder
     obs = {"image": th.randint(0, 256, (4, 9, 16, 16)).float() / 255, "proprio": th.randn(4, 4)}
     expected = th.cat([encoder.encoders["image"](obs["image"]), encoder.encoders["proprio"](obs["proprio"])], dim=1)
     assert th.equal(encoder(obs), expected)
 
 
-@pytest.mark.parametrize("name, pad, copies", [("vanilla_sac", 0, (1, 1)), ("drq_sac", 4, (2, 2))])
+@pytest.mark.parametrize("name, pad, copies", [("vanilla_sac", 0, (1, 1)), ("drq_sac", 4, (2, 2)), ("db_sac", 4, (1, 1))])
 def test_random_shift_gets_k_and_m_copies_of_the_batch(name, pad, copies, monkeypatch):
     model = filled(make_tiny(name))
     calls: list[tuple[int, int]] = []
@@ -207,6 +225,35 @@ def test_drq_targets_move_by_ema_at_drqs_single_rate():
     assert all(not p.requires_grad for p in policy.critic_target.parameters())
 
 
+def test_db_loss_is_the_weighted_sum_of_its_terms():
+    model = filled(make_tiny("db_sac", kl_weight=0.5, nce_weight=0.2, likelihood_weight=0.3))
+    model.train(gradient_steps=1, batch_size=BATCH)
+    values = model.logger.name_to_value
+    expected = 0.5 * values["train/db_kl"] + 0.2 * values["train/db_info_nce"] + 0.3 * values["train/db_nll"]
+    assert values["train/db_loss"] == pytest.approx(expected, rel=1e-5)
+    assert values["train/db_kl"] >= 0 and 0 <= values["train/db_info_nce_accuracy"] <= 1
+
+
+def test_db_loss_falls():
+    model = filled(make_tiny("db_sac", learning_starts=300, db_learning_rate=1e-3))
+    history = []
+    for _ in range(15):
+        model.train(gradient_steps=10, batch_size=BATCH)
+        history.append(model.logger.name_to_value["train/db_loss"])
+    assert np.mean(history[-3:]) < np.mean(history[:3]) - 0.1, history
+
+
+def test_db_target_projection_head_moves_with_the_target_encoder():
+    model = filled(make_tiny("db_sac"))
+    policy = model.policy
+    before = [p.clone() for p in policy.projection_head_target.parameters()]
+    model.train(gradient_steps=1, batch_size=BATCH)  # step 0: targets update at encoder_tau = 0.05
+    online, after = policy.projection_head.parameters(), policy.projection_head_target.parameters()
+    for old, new, target in zip(before, online, after, strict=True):
+        assert th.allclose(target, 0.95 * old + 0.05 * new, atol=1e-6)
+    assert all(not p.requires_grad for p in policy.projection_head_target.parameters())
+
+
 def test_registry_names_reach_the_right_switches():
     assert set(CONTENDERS) >= {"mib", "mib_non_kl", "mib_non_loss", "mib_non_img", "mib_non_prop", "vanilla_sac", "drq_sac"}
     models = {name: make_tiny(name) for name in CONTENDERS}
@@ -223,7 +270,10 @@ def test_registry_names_reach_the_right_switches():
     assert (vanilla.image_pad, vanilla.target_augmentations, vanilla.q_augmentations, vanilla.encoder_tau) == (0, 1, 1, 0.05)
     assert (shifted.image_pad, shifted.target_augmentations, shifted.q_augmentations) == (4, 1, 1)
     assert (drq.image_pad, drq.target_augmentations, drq.q_augmentations, drq.encoder_tau) == (4, 2, 2, 0.01)
-    assert {CONTENDERS[name].zoo_algo for name in CONTENDERS} == {"mib_sac", "vanilla_sac", "drq_sac"}
+    db = models["db_sac"]
+    assert type(db) is DBSAC and isinstance(db.policy, DBPolicy) and db.auxiliary_optimizer is not None
+    assert (db.image_pad, db.kl_weight, db.nce_weight, db.likelihood_weight, db.db_learning_rate) == (4, 0.1, 0.01, 0.1, 1e-4)
+    assert {CONTENDERS[name].zoo_algo for name in CONTENDERS} == {"mib_sac", "vanilla_sac", "drq_sac", "db_sac"}
 
 
 def test_registry_merges_shared_kwargs_and_refuses_to_undo_a_switch():
@@ -248,8 +298,11 @@ def test_bad_arguments_get_clear_errors():
         make_tiny("drq_sac", policy_kwargs={"net_arch": [8], "image_keys": ("proprio",), "vector_keys": ()})
 
 
-@pytest.mark.parametrize("algo, algorithm", [("vanilla_sac", VanillaSAC), ("drq_sac", DrQSAC)])
-def test_zoo_registration_and_yaml(algo, algorithm):
+@pytest.mark.parametrize(
+    "algo, algorithm, policy",
+    [("vanilla_sac", VanillaSAC, "ConcatPolicy"), ("drq_sac", DrQSAC, "ConcatPolicy"), ("db_sac", DBSAC, "DBPolicy")],
+)
+def test_zoo_registration_and_yaml(algo, algorithm, policy):
     from rl_zoo3.utils import ALGOS
 
     from sb3_mib.zoo import hyperparams_path, register
@@ -270,14 +323,26 @@ def test_zoo_registration_and_yaml(algo, algorithm):
         params = config[env_id]
         assert (params["batch_size"], params["env_kwargs"]["action_repeat"]) == (batch_size, action_repeat)
         assert params["n_timesteps"] * action_repeat == env_steps
-        assert params["policy"] == "ConcatPolicy"
+        assert params["policy"] == policy
         shared = {"buffer_size": 100_000, "learning_starts": 1000, "learning_rate": 1e-3, "tau": 0.01, "gamma": 0.99}
         assert {key: params[key] for key in shared} == shared
     # The YAML's arguments build the algorithm with the defaults it documents.
     params = dict(config["sb3_mib/HurdleWalkerWalk-v0"])
     for key in ("n_timesteps", "env_kwargs", "callback"):
         params.pop(key)
-    model = algorithm(env=TinyMultimodalEnv(), **{**params, "buffer_size": 100, "policy_kwargs": TINY_CONCAT_POLICY_KWARGS})
-    default = algorithm("ConcatPolicy", TinyMultimodalEnv(), buffer_size=100, policy_kwargs=TINY_CONCAT_POLICY_KWARGS)
-    for key in ("image_pad", "target_augmentations", "q_augmentations", "encoder_tau", "tau", "batch_size", "learning_starts"):
+    policy_kwargs = tiny_policy_kwargs(algo)
+    model = algorithm(env=TinyMultimodalEnv(), **{**params, "buffer_size": 100, "policy_kwargs": policy_kwargs})
+    default = algorithm(policy, TinyMultimodalEnv(), buffer_size=100, policy_kwargs=policy_kwargs)
+    documented = [
+        "image_pad",
+        "target_augmentations",
+        "q_augmentations",
+        "encoder_tau",
+        "tau",
+        "batch_size",
+        "learning_starts",
+    ]
+    if algo == "db_sac":
+        documented += ["kl_weight", "nce_weight", "likelihood_weight", "db_learning_rate"]
+    for key in documented:
         assert getattr(model, key) == getattr(default, key), key

@@ -330,6 +330,9 @@ class ConcatSAC(SAC):
         self._encoder_target_params = list(policy.target_encoder.parameters())
         self._critic_params = [p for group in policy.critic.optimizer.param_groups for p in group["params"]]
         self._actor_params = [p for group in policy.actor.optimizer.param_groups for p in group["params"]]
+        # Set by subclasses with a representation loss (see _auxiliary_loss).
+        self.auxiliary_optimizer: th.optim.Optimizer | None = None
+        self._auxiliary_params: list[nn.Parameter] = []
 
     def _augmented(self, observations: dict[str, th.Tensor], copies: int) -> dict[str, th.Tensor]:
         """``copies`` independently random-shifted copies of the batch, stacked along the batch axis, then scaled."""
@@ -355,6 +358,18 @@ class ConcatSAC(SAC):
             )
             next_v = (next_q - ent_coef * next_log_prob.reshape(-1, 1)).view(self.target_augmentations, -1, 1).mean(dim=0)
             return rewards + (1 - dones) * discounts * next_v
+
+    def _auxiliary_loss(
+        self, features: th.Tensor, actions: th.Tensor, next_inputs: dict[str, th.Tensor], metrics: dict[str, list[th.Tensor]]
+    ) -> th.Tensor | None:
+        """A representation loss that ``auxiliary_optimizer`` minimises over ``_auxiliary_params``; None: none.
+
+        :param features: the first augmented copy's online features (with gradient)
+        :param actions: the minibatch's actions
+        :param next_inputs: the K augmented, preprocessed copies of the next observations, stacked
+        :param metrics: where to append the loss terms to log
+        """
+        return None
 
     def train(self, gradient_steps: int, batch_size: int = 64) -> None:
         policy = self.policy
@@ -382,7 +397,15 @@ class ConcatSAC(SAC):
             metrics["critic_loss"].append(critic_loss.detach())
             first = features[: data.actions.shape[0]]
 
-            self._step(policy.critic.optimizer, self._critic_params, th.autograd.grad(critic_loss, self._critic_params))
+            auxiliary = self._auxiliary_loss(first, data.actions, next_inputs, metrics)
+            if auxiliary is None:
+                self._step(policy.critic.optimizer, self._critic_params, th.autograd.grad(critic_loss, self._critic_params))
+            else:
+                # Both losses differentiate the same forward pass; each optimizer steps its own parameters (as MIB).
+                critic_grads = th.autograd.grad(critic_loss, self._critic_params, retain_graph=True)
+                auxiliary_grads = th.autograd.grad(auxiliary, self._auxiliary_params)
+                self._step(policy.critic.optimizer, self._critic_params, critic_grads)
+                self._step(self.auxiliary_optimizer, self._auxiliary_params, auxiliary_grads)  # type: ignore[arg-type]
 
             # Actor and temperature on the detached features (the actor never trains the encoder).
             if step % self.actor_update_interval == 0:
@@ -401,4 +424,10 @@ class ConcatSAC(SAC):
 
     def _excluded_save_params(self) -> list[str]:
         # The MIB arguments sb3_mib.SAC sets are meaningless here; __init__ sets them again on load.
-        return [*super()._excluded_save_params(), "kl_coef", "mib_learning_rate"]
+        return [*super()._excluded_save_params(), "kl_coef", "mib_learning_rate", "_auxiliary_params"]
+
+    def _get_torch_save_params(self) -> tuple[list[str], list[str]]:
+        state_dicts, variables = super()._get_torch_save_params()
+        if self.auxiliary_optimizer is not None:
+            state_dicts.append("auxiliary_optimizer")
+        return state_dicts, variables

@@ -18,6 +18,7 @@ from typing import Any, NamedTuple
 from stable_baselines3.common.base_class import BaseAlgorithm
 from stable_baselines3.common.type_aliases import GymEnv
 
+from sb3_mib.baselines.db_sac import DBSAC
 from sb3_mib.baselines.drq_sac import DrQSAC
 from sb3_mib.baselines.vanilla_sac import VanillaSAC
 from sb3_mib.mib.sac import SAC
@@ -48,6 +49,7 @@ CONTENDERS: dict[str, Contender] = {
         VanillaSAC, {"policy": "ConcatPolicy", "image_pad": 4}, "Vanilla SAC (shift)", "vanilla_sac"
     ),
     "drq_sac": Contender(DrQSAC, {"policy": "ConcatPolicy"}, "DrQ", "drq_sac"),
+    "db_sac": Contender(DBSAC, {"policy": "DBPolicy"}, "DB", "db_sac"),
 }
 
 

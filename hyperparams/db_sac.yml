@@ -1,0 +1,70 @@
+# DB baseline (Dynamic Bottleneck, Bai et al. 2021, on the concatenated image and proprio codes; sb3_mib/baselines/db_sac.py):
+# SAC-AE's SAC with MIB's settings (SPEC section 3), plus DB's loss trained by its own Adam at MIB's rate.
+# Used by `python -m rl_zoo3.train --algo db_sac` and `python -m sb3_mib.train --algo db_sac`.
+#
+# n_timesteps counts AGENT steps (SB3's total_timesteps); the paper counts ENVIRONMENT steps = agent steps x action_repeat.
+
+db_sac_defaults: &db_sac
+  policy: DBPolicy
+  buffer_size: 100000
+  learning_starts: 1000
+  learning_rate: 0.001        # critic (and with it the encoders), actor and temperature (Adam)
+  tau: 0.01                   # Q target EMA
+  target_update_interval: 2   # gradient steps
+  actor_update_interval: 2    # gradient steps
+  gamma: 0.99
+  ent_coef: auto_0.1          # learned temperature, initial value 0.1, target entropy -|A|
+  train_freq: 1
+  gradient_steps: 1
+  encoder_tau: 0.05           # target encoder and target projection head EMA (as MIB)
+  image_pad: 4                # random shift, as MIB's pipeline (see db_sac.py)
+  db_learning_rate: 0.0001    # DB optimizer (Adam), MIB's rate
+  kl_weight: 0.1              # DB's defaults for the three terms
+  nce_weight: 0.01
+  likelihood_weight: 0.1
+  callback:
+    - sb3_mib.callbacks.ProgressCSVCallback
+
+walker: &walker
+  <<: *db_sac
+  batch_size: 128
+  env_kwargs:
+    action_repeat: 2
+
+sb3_mib/HurdleWalkerWalk-v0:
+  <<: *walker
+  n_timesteps: 250000  # = 500K environment steps at action repeat 2
+
+sb3_mib/HurdleWalkerRun-v0:
+  <<: *walker
+  n_timesteps: 500000  # = 1M environment steps at action repeat 2
+
+sb3_mib/HurdleCheetahRun-v0:
+  <<: *db_sac
+  batch_size: 512
+  env_kwargs:
+    action_repeat: 4
+  n_timesteps: 250000  # = 1M environment steps at action repeat 4
+
+sb3_mib/AntEmpty-v0:
+  <<: *db_sac
+  batch_size: 512
+  env_kwargs:
+    action_repeat: 2
+  n_timesteps: 250000  # = 500K environment steps at action repeat 2
+
+# The hurdle-free DMC tasks with the same egocentric observation (same budgets as their hurdle versions).
+sb3_mib/WalkerWalk-v0:
+  <<: *walker
+  n_timesteps: 250000  # = 500K environment steps at action repeat 2
+
+sb3_mib/WalkerRun-v0:
+  <<: *walker
+  n_timesteps: 500000  # = 1M environment steps at action repeat 2
+
+sb3_mib/CheetahRun-v0:
+  <<: *db_sac
+  batch_size: 512
+  env_kwargs:
+    action_repeat: 4
+  n_timesteps: 250000  # = 1M environment steps at action repeat 4

@@ -1,0 +1,180 @@
+"""DB, the Dynamic Bottleneck (Bai et al., ICML 2021), as the paper's baseline: SAC-AE's SAC plus DB on ``[c^i, c^p]``.
+
+"We augmented SAC [SAC-AE] with DB model that takes the concatenation of image representations and
+proprioceptive representations as inputs" (You & Liu, Appendix "Baseline Implementation"). DB's model, as in
+its official code (``dynamic_bottleneck.py``), on the concatenated codes s_t of the encoders:
+
+    q(Z_t | s_t, a_t)    transition network: a diagonal Gaussian (std = softplus, at least 1e-3)
+    p(s' | Z_t)          generative network: a Gaussian with learned mean and one learned std (at least 0.1)
+    s_{t+1}^-            the next codes from the EMA target encoder (no gradient)
+
+    L_DB = w_kl * KL( q(Z_t | s_t, a_t) || N(0, I) )                       (compress s_t, a_t)
+         + w_nce * InfoNCE( l(s'~p(.|Z_t)), l^-(s_{t+1}^-) ; W )            (predict s_{t+1}: contrastive)
+         - w_l2 * log p(s_{t+1}^- | Z_t)                                   (predict s_{t+1}: Gaussian likelihood)
+
+with l / l^- DB's projection head (Linear, LayerNorm, ReLU, Linear, LayerNorm) and its EMA copy, and the
+score ``l(.)^T W l^-(.)`` (rows shifted by their maximum, temperature 1). Weights are DB's defaults (KL 0.1,
+likelihood 0.1, InfoNCE 0.01). The DB loss trains the encoders (as MIB's loss does) with its own Adam at MIB's
+rate 1e-4; the critic trains them too; the actor sees s_t detached.
+
+Where we differ from DB's code, which is PPO on Atari: SAC (the paper's choice); the momentum encoder is the
+critic's EMA target encoder (tau 0.05, as MIB's target encoders; DB's is 0.001); two-layer MLPs (width
+``hidden_dim``) replace the residual transition and generative networks; sizes follow MIB (latent 50,
+projection 50) instead of DB's 128. Random shift (pad 4) is on, as in MIB's pipeline, whose representation loss
+DB's replaces in this comparison (the paper does not say; ``image_pad=0`` turns it off).
+"""
+
+from __future__ import annotations
+
+import copy
+from collections.abc import Iterator
+from typing import Any, ClassVar
+
+import torch as th
+from gymnasium import spaces
+from stable_baselines3.common.policies import BasePolicy
+from stable_baselines3.common.preprocessing import get_action_dim
+from stable_baselines3.common.type_aliases import GymEnv, Schedule
+from torch import nn
+from torch.nn import functional as F
+
+from sb3_mib import losses
+from sb3_mib.baselines.common import ConcatPolicy, ConcatSAC
+from sb3_mib.encoders import sac_ae_weight_init
+
+
+def _mlp(input_dim: int, hidden_dim: int, output_dim: int) -> nn.Sequential:
+    return nn.Sequential(nn.Linear(input_dim, hidden_dim), nn.ReLU(), nn.Linear(hidden_dim, output_dim))
+
+
+class DBPolicy(ConcatPolicy):
+    """:class:`~sb3_mib.baselines.common.ConcatPolicy` plus the Dynamic Bottleneck's networks.
+
+    :param latent_dim: size of DB's bottleneck Z (50, as MIB's z)
+    :param db_hidden_dim: hidden width of the transition, generative and projection networks (1024, as MIB's heads)
+    :param projection_dim: output size of the projection head (50)
+    :param observation_space: as :class:`~sb3_mib.baselines.common.ConcatPolicy`
+    :param action_space: as :class:`~sb3_mib.baselines.common.ConcatPolicy`
+    :param lr_schedule: as :class:`~sb3_mib.baselines.common.ConcatPolicy`
+    :param kwargs: :class:`~sb3_mib.baselines.common.ConcatPolicy`'s other arguments
+    """
+
+    def __init__(
+        self,
+        observation_space: spaces.Space,
+        action_space: spaces.Box,
+        lr_schedule: Schedule,
+        latent_dim: int = 50,
+        db_hidden_dim: int = 1024,
+        projection_dim: int = 50,
+        **kwargs: Any,
+    ):
+        self.latent_dim, self.db_hidden_dim, self.projection_dim = latent_dim, db_hidden_dim, projection_dim
+        super().__init__(observation_space, action_space, lr_schedule, **kwargs)
+
+    def _build(self, lr_schedule: Schedule) -> None:
+        super()._build(lr_schedule)
+        code_dim, hidden = self.encoder.features_dim, self.db_hidden_dim
+        self.transition = _mlp(code_dim + get_action_dim(self.action_space), hidden, 2 * self.latent_dim)
+        self.generative = _mlp(self.latent_dim, hidden, code_dim)
+        self.generative_std = nn.Parameter(th.ones(()))  # DB's GenerativeNetworkGaussianFix: one std for all dims
+        self.projection_head = nn.Sequential(
+            nn.Linear(code_dim, hidden),
+            nn.LayerNorm(hidden),
+            nn.ReLU(),
+            nn.Linear(hidden, self.projection_dim),
+            nn.LayerNorm(self.projection_dim),
+        )
+        for module in (self.transition, self.generative, self.projection_head):
+            module.apply(sac_ae_weight_init)
+        self.projection_head_target = copy.deepcopy(self.projection_head).requires_grad_(False)
+        self.score_weight = nn.Parameter(th.rand(self.projection_dim, self.projection_dim))  # DB's (and CURL's) W init
+
+    def _get_constructor_parameters(self) -> dict[str, Any]:
+        data = super()._get_constructor_parameters()
+        data.update(latent_dim=self.latent_dim, db_hidden_dim=self.db_hidden_dim, projection_dim=self.projection_dim)
+        return data
+
+    def db_parameters(self) -> Iterator[nn.Parameter]:
+        """What the DB loss trains: the encoders, the transition, generative and projection networks, and W."""
+        yield from self.encoder.parameters()
+        yield from self.transition.parameters()
+        yield from self.generative.parameters()
+        yield self.generative_std
+        yield from self.projection_head.parameters()
+        yield self.score_weight
+
+    def set_training_mode(self, mode: bool) -> None:
+        super().set_training_mode(mode)
+        for module in (self.transition, self.generative, self.projection_head):
+            module.train(mode)
+
+
+class DBSAC(ConcatSAC):
+    """SAC-AE-style SAC whose encoders are also trained by the Dynamic Bottleneck loss (see the module docstring).
+
+    :param policy: the policy (``"DBPolicy"``)
+    :param env: the training env
+    :param kl_weight: weight of the KL term (DB: 0.1)
+    :param nce_weight: weight of the InfoNCE term (DB: 0.01)
+    :param likelihood_weight: weight of the Gaussian negative log-likelihood of the next codes (DB's "L2" term, 0.1)
+    :param db_learning_rate: learning rate of the DB optimizer (Adam; 1e-4, MIB's)
+    :param image_pad: random-shift padding in pixels (4)
+    :param kwargs: :class:`~sb3_mib.baselines.common.ConcatSAC`'s other arguments
+    """
+
+    policy_aliases: ClassVar[dict[str, type[BasePolicy]]] = {"DBPolicy": DBPolicy}
+    policy: DBPolicy  # type: ignore[assignment]
+
+    def __init__(
+        self,
+        policy: str | type[DBPolicy],
+        env: GymEnv | str,
+        kl_weight: float = 0.1,
+        nce_weight: float = 0.01,
+        likelihood_weight: float = 0.1,
+        db_learning_rate: float = 1e-4,
+        image_pad: int = 4,
+        **kwargs: Any,
+    ):
+        if min(kl_weight, nce_weight, likelihood_weight) < 0:
+            raise ValueError(f"DB's loss weights must be >= 0, got {kl_weight}, {nce_weight}, {likelihood_weight}.")
+        self.kl_weight, self.nce_weight, self.likelihood_weight = kl_weight, nce_weight, likelihood_weight
+        self.db_learning_rate = db_learning_rate
+        super().__init__(policy, env, image_pad=image_pad, **kwargs)
+
+    def _setup_model(self) -> None:
+        super()._setup_model()
+        if not isinstance(self.policy, DBPolicy):
+            raise ValueError(f"DBSAC trains a DBPolicy (policy='DBPolicy'); got {type(self.policy).__name__}.")
+        self._auxiliary_params = list(self.policy.db_parameters())
+        self.auxiliary_optimizer = th.optim.Adam(self._auxiliary_params, lr=self.db_learning_rate)
+        # The target projection head moves with the target encoder, at encoder_tau.
+        self._encoder_params += list(self.policy.projection_head.parameters())
+        self._encoder_target_params += list(self.policy.projection_head_target.parameters())
+
+    def _auxiliary_loss(
+        self, features: th.Tensor, actions: th.Tensor, next_inputs: dict[str, th.Tensor], metrics: dict[str, list[th.Tensor]]
+    ) -> th.Tensor:
+        """The DB loss of the module docstring on one minibatch (the first augmented copy of the next observations)."""
+        policy = self.policy
+        batch = actions.shape[0]
+        with th.no_grad():
+            next_codes = policy.target_encoder({key: value[:batch] for key, value in next_inputs.items()})
+            keys = policy.projection_head_target(next_codes)
+        mean, pre_std = policy.transition(th.cat([features, actions], dim=1)).chunk(2, dim=1)
+        std = F.softplus(pre_std).clamp(min=1e-3)
+        latent = mean + std * th.randn_like(std)
+        predicted_mean = policy.generative(latent)
+        predicted_std = F.softplus(policy.generative_std).clamp(min=0.1).expand_as(predicted_mean)
+        predicted = predicted_mean + predicted_std * th.randn_like(predicted_mean)
+        scores = losses.bilinear_scores(policy.projection_head(predicted), keys, policy.score_weight)
+        scores = scores - scores.max(dim=1, keepdim=True).values.detach()  # DB's ContrastiveHead (temperature 1)
+        kl = losses.kl_to_standard_normal(mean, std).mean()
+        info_nce = losses.info_nce_from_scores(scores)
+        nll = -th.distributions.Normal(predicted_mean, predicted_std).log_prob(next_codes).sum(dim=1).mean()
+        loss = self.kl_weight * kl + self.nce_weight * info_nce + self.likelihood_weight * nll
+        for name, value in (("db_kl", kl), ("db_info_nce", info_nce), ("db_nll", nll), ("db_loss", loss)):
+            metrics[name].append(value.detach())
+        metrics["db_info_nce_accuracy"].append(losses.contrastive_accuracy(scores.detach()))
+        return loss
