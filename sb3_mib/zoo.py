@@ -1,7 +1,7 @@
 """RL Zoo integration: register ``mib_sac`` with rl-zoo3 (algorithm, hyperparameters, Optuna sampler).
 
-The paper's baselines ``vanilla_sac``, ``drq_sac`` and ``db_sac`` (:mod:`sb3_mib.baselines`) are registered as algorithms
-with their own ``hyperparams/<algo>.yml``; only ``mib_sac`` has an Optuna sampler.
+The paper's baselines ``vanilla_sac``, ``drq_sac``, ``db_sac`` and ``mummi_sac`` (:mod:`sb3_mib.baselines`) are
+registered as algorithms with their own ``hyperparams/<algo>.yml``; only ``mib_sac`` has an Optuna sampler.
 
 rl-zoo3 has no plugin mechanism: its scripts check ``--algo`` against ``rl_zoo3.utils.ALGOS`` when they
 parse their arguments, read ``hyperparams/<algo>.yml`` from rl-zoo3's own folder and look up the Optuna
@@ -39,6 +39,7 @@ ALGORITHMS: dict[str, str] = {
     "vanilla_sac": "sb3_mib.baselines.vanilla_sac:VanillaSAC",
     "drq_sac": "sb3_mib.baselines.drq_sac:DrQSAC",
     "db_sac": "sb3_mib.baselines.db_sac:DBSAC",
+    "mummi_sac": "sb3_mib.baselines.mummi_sac:MuMMISAC",
 }
 
 # Where the YAML files are looked up, in order: an explicit folder, the copy inside an installed

@@ -11,13 +11,28 @@ import yaml
 from conftest import TINY_POLICY_KWARGS, TinyMultimodalEnv
 
 from sb3_mib import SAC
-from sb3_mib.baselines import CONTENDERS, DBSAC, ConcatExtractor, ConcatPolicy, ConcatSAC, DBPolicy, DrQSAC, VanillaSAC, make
+from sb3_mib.baselines import (
+    CONTENDERS,
+    DBSAC,
+    ConcatExtractor,
+    ConcatPolicy,
+    ConcatSAC,
+    DBPolicy,
+    DrQSAC,
+    MuMMIPolicy,
+    MuMMISAC,
+    PoEExtractor,
+    VanillaSAC,
+    make,
+)
 from sb3_mib.baselines import common as baselines_common
+from sb3_mib.baselines.mummi_sac import mse_scores
 from sb3_mib.baselines.registry import contender_kwargs
 from sb3_mib.buffers import FrameStackReplayBuffer
 
 BATCH = 32
-BASELINES = ["vanilla_sac", "drq_sac", "db_sac"]
+BASELINES = ["vanilla_sac", "drq_sac", "db_sac", "mummi_sac"]
+CONCAT_BASELINES = ["vanilla_sac", "drq_sac", "db_sac"]
 TINY_CONCAT_POLICY_KWARGS = {
     "net_arch": [32, 32],
     "features_extractor_kwargs": {"encoder_feature_dim": 8, "vector_hidden_dim": 32},
@@ -32,13 +47,24 @@ def one_thread():
     th.set_num_threads(threads)
 
 
-TINY_DB_POLICY_KWARGS = {**TINY_CONCAT_POLICY_KWARGS, "latent_dim": 8, "db_hidden_dim": 32, "projection_dim": 8}
+TINY_BASELINE_POLICY_KWARGS = {
+    "db_sac": {**TINY_CONCAT_POLICY_KWARGS, "latent_dim": 8, "db_hidden_dim": 32, "projection_dim": 8},
+    "mummi_sac": {
+        "net_arch": [32, 32],
+        "features_extractor_kwargs": {
+            "encoder_feature_dim": 8,
+            "vector_hidden_dim": 32,
+            "latent_dim": 8,
+            "expert_hidden_dim": 32,
+        },
+    },
+}
 
 
 def tiny_policy_kwargs(name: str) -> dict:
     if CONTENDERS[name].algorithm is SAC:
         return copy.deepcopy(TINY_POLICY_KWARGS)
-    return copy.deepcopy(TINY_DB_POLICY_KWARGS if name == "db_sac" else TINY_CONCAT_POLICY_KWARGS)
+    return copy.deepcopy(TINY_BASELINE_POLICY_KWARGS.get(name, TINY_CONCAT_POLICY_KWARGS))
 
 
 class NoisyImageEnv(TinyMultimodalEnv):
@@ -60,9 +86,10 @@ def filled(model):
 
 
 def parts(policy: ConcatPolicy) -> dict[str, th.nn.Module]:
+    encoders = policy.encoder.codes.encoders if isinstance(policy, MuMMIPolicy) else policy.encoder.encoders
     modules = {
-        "image_encoder": policy.encoder.encoders["image"],
-        "proprio_encoder": policy.encoder.encoders["proprio"],
+        "image_encoder": encoders["image"],
+        "proprio_encoder": encoders["proprio"],
         "actor": th.nn.ModuleList([policy.actor.latent_pi, policy.actor.mu, policy.actor.log_std]),
         "q_networks": th.nn.ModuleList(policy.critic.q_networks),
     }
@@ -71,6 +98,9 @@ def parts(policy: ConcatPolicy) -> dict[str, th.nn.Module]:
             [*policy.transition.parameters(), *policy.generative.parameters(), policy.generative_std, policy.score_weight]
         )
         modules["projection_head"] = policy.projection_head
+    if isinstance(policy, MuMMIPolicy):
+        modules["experts"] = policy.encoder.experts
+        modules["joint_transform"] = policy.joint_transform
     return modules
 
 
@@ -113,12 +143,15 @@ def test_baseline_trains_saves_and_loads(name, tmp_path):
     "name, active, expected",
     [
         *[(name, "actor", {"actor"}) for name in BASELINES],
-        *[(name, "critic", {"image_encoder", "proprio_encoder", "q_networks"}) for name in BASELINES],
+        *[(name, "critic", {"image_encoder", "proprio_encoder", "q_networks"}) for name in CONCAT_BASELINES],
+        ("mummi_sac", "critic", {"image_encoder", "proprio_encoder", "experts", "q_networks"}),
         ("db_sac", "auxiliary", {"image_encoder", "proprio_encoder", "db_heads", "projection_head"}),
+        ("mummi_sac", "auxiliary", {"image_encoder", "proprio_encoder", "experts", "joint_transform"}),
     ],
 )
 def test_gradient_routing_critic_trains_encoders_actor_is_detached(name, active, expected):
-    model = filled(make_tiny(name))
+    # Noise images: with TinyMultimodalEnv's sparse frames, MuMMI's image expert starts at ReLU(0) and passes no gradient.
+    model = filled(make_tiny(name, env=NoisyImageEnv()))
     optimizers = {"actor": model.actor.optimizer, "critic": model.critic.optimizer}
     if model.auxiliary_optimizer is not None:
         optimizers["auxiliary"] = model.auxiliary_optimizer
@@ -133,7 +166,7 @@ def test_gradient_routing_critic_trains_encoders_actor_is_detached(name, active,
     assert not encoder_ids & {id(p) for group in model.actor.optimizer.param_groups for p in group["params"]}
 
 
-@pytest.mark.parametrize("name", BASELINES)
+@pytest.mark.parametrize("name", CONCAT_BASELINES)
 def test_features_are_the_concatenated_codes(name):
     model = make_tiny(name)
     encoder = model.policy.encoder
@@ -146,7 +179,10 @@ def test_features_are_the_concatenated_codes(name):
     assert th.equal(encoder(obs), expected)
 
 
-@pytest.mark.parametrize("name, pad, copies", [("vanilla_sac", 0, (1, 1)), ("drq_sac", 4, (2, 2)), ("db_sac", 4, (1, 1))])
+@pytest.mark.parametrize(
+    "name, pad, copies",
+    [("vanilla_sac", 0, (1, 1)), ("drq_sac", 4, (2, 2)), ("db_sac", 4, (1, 1)), ("mummi_sac", 4, (1, 1))],
+)
 def test_random_shift_gets_k_and_m_copies_of_the_batch(name, pad, copies, monkeypatch):
     model = filled(make_tiny(name))
     calls: list[tuple[int, int]] = []
@@ -254,6 +290,39 @@ def test_db_target_projection_head_moves_with_the_target_encoder():
     assert all(not p.requires_grad for p in policy.projection_head_target.parameters())
 
 
+def test_mummi_features_are_the_product_of_experts():
+    means = th.tensor([[[1.0, 0.0]], [[3.0, 2.0]]])  # [modality, batch, latent]
+    stds = th.tensor([[[1.0, 1.0]], [[0.5, 1.0]]])
+    # Weights 1/sigma: (1 * 1 + 2 * 3) / (1 + 2 + 0.01) and (0 + 2) / (1 + 1 + 0.01).
+    assert th.allclose(PoEExtractor.fuse(means, stds), th.tensor([[7.0 / 3.01, 2.0 / 2.01]]))
+    model = make_tiny("mummi_sac")
+    encoder = model.policy.encoder
+    obs = {"image": th.rand(4, 9, 16, 16), "proprio": th.randn(4, 4)}
+    means, stds = encoder.expert_distributions(obs)
+    assert means.shape == stds.shape == (2, 4, 8) and bool((stds >= 0.1).all())
+    assert th.equal(encoder(obs), PoEExtractor.fuse(means, stds))
+    assert model.policy.actor.latent_pi[0].in_features == 8  # the actor takes j_t
+
+
+def test_mummi_loss_is_the_infonce_of_the_joint_against_each_expert():
+    queries, keys = th.tensor([[0.0, 0.0], [1.0, 1.0]]), th.tensor([[0.0, 1.0], [1.0, 1.0]])
+    assert th.allclose(mse_scores(queries, keys), -th.tensor([[1.0, 2.0], [1.0, 0.0]]))
+    model = filled(make_tiny("mummi_sac", contrastive_coef=0.5))
+    model.train(gradient_steps=1, batch_size=BATCH)
+    values = model.logger.name_to_value
+    expected = 0.5 * (values["train/mummi_info_nce_image"] + values["train/mummi_info_nce_proprio"])
+    assert values["train/mummi_loss"] == pytest.approx(expected, rel=1e-5)
+
+
+def test_mummi_loss_falls():
+    model = filled(make_tiny("mummi_sac", learning_starts=300, mummi_learning_rate=1e-3))
+    history = []
+    for _ in range(15):
+        model.train(gradient_steps=10, batch_size=BATCH)
+        history.append(model.logger.name_to_value["train/mummi_loss"])
+    assert np.mean(history[-3:]) < np.mean(history[:3]) - 0.3, history
+
+
 def test_registry_names_reach_the_right_switches():
     assert set(CONTENDERS) >= {"mib", "mib_non_kl", "mib_non_loss", "mib_non_img", "mib_non_prop", "vanilla_sac", "drq_sac"}
     models = {name: make_tiny(name) for name in CONTENDERS}
@@ -273,7 +342,11 @@ def test_registry_names_reach_the_right_switches():
     db = models["db_sac"]
     assert type(db) is DBSAC and isinstance(db.policy, DBPolicy) and db.auxiliary_optimizer is not None
     assert (db.image_pad, db.kl_weight, db.nce_weight, db.likelihood_weight, db.db_learning_rate) == (4, 0.1, 0.01, 0.1, 1e-4)
-    assert {CONTENDERS[name].zoo_algo for name in CONTENDERS} == {"mib_sac", "vanilla_sac", "drq_sac", "db_sac"}
+    mummi = models["mummi_sac"]
+    assert type(mummi) is MuMMISAC and isinstance(mummi.policy.encoder, PoEExtractor)
+    assert (mummi.image_pad, mummi.contrastive_coef, mummi.mummi_learning_rate) == (4, 1.0, 1e-4)
+    zoo_algos = {CONTENDERS[name].zoo_algo for name in CONTENDERS}
+    assert zoo_algos == {"mib_sac", "vanilla_sac", "drq_sac", "db_sac", "mummi_sac"}
 
 
 def test_registry_merges_shared_kwargs_and_refuses_to_undo_a_switch():
@@ -300,7 +373,12 @@ def test_bad_arguments_get_clear_errors():
 
 @pytest.mark.parametrize(
     "algo, algorithm, policy",
-    [("vanilla_sac", VanillaSAC, "ConcatPolicy"), ("drq_sac", DrQSAC, "ConcatPolicy"), ("db_sac", DBSAC, "DBPolicy")],
+    [
+        ("vanilla_sac", VanillaSAC, "ConcatPolicy"),
+        ("drq_sac", DrQSAC, "ConcatPolicy"),
+        ("db_sac", DBSAC, "DBPolicy"),
+        ("mummi_sac", MuMMISAC, "MuMMIPolicy"),
+    ],
 )
 def test_zoo_registration_and_yaml(algo, algorithm, policy):
     from rl_zoo3.utils import ALGOS
@@ -342,7 +420,9 @@ def test_zoo_registration_and_yaml(algo, algorithm, policy):
         "batch_size",
         "learning_starts",
     ]
-    if algo == "db_sac":
-        documented += ["kl_weight", "nce_weight", "likelihood_weight", "db_learning_rate"]
+    documented += {
+        "db_sac": ["kl_weight", "nce_weight", "likelihood_weight", "db_learning_rate"],
+        "mummi_sac": ["contrastive_coef", "mummi_learning_rate"],
+    }.get(algo, [])
     for key in documented:
         assert getattr(model, key) == getattr(default, key), key

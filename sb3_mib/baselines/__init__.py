@@ -3,15 +3,28 @@
 - :class:`VanillaSAC` (``vanilla_sac``): concatenated image and proprio codes, encoders trained by the critic alone.
 - :class:`DrQSAC` (``drq_sac``): the same with DrQ's random shift and K = M = 2 target/Q averaging.
 - :class:`DBSAC` (``db_sac``): the same plus the Dynamic Bottleneck loss on the concatenated codes.
+- :class:`MuMMISAC` (``mummi_sac``): MuMMI's product-of-experts fusion and InfoNCE objective, on SAC (no world model).
 - :mod:`sb3_mib.baselines.registry`: MIB, its ablations and these baselines by name.
-
-Not here yet: MuMMI.
 """
 
 from sb3_mib.baselines.common import ConcatExtractor, ConcatPolicy, ConcatSAC
 from sb3_mib.baselines.db_sac import DBSAC, DBPolicy
 from sb3_mib.baselines.drq_sac import DrQSAC
+from sb3_mib.baselines.mummi_sac import MuMMIPolicy, MuMMISAC, PoEExtractor
 from sb3_mib.baselines.registry import CONTENDERS, make
 from sb3_mib.baselines.vanilla_sac import VanillaSAC
 
-__all__ = ["CONTENDERS", "DBSAC", "ConcatExtractor", "ConcatPolicy", "ConcatSAC", "DBPolicy", "DrQSAC", "VanillaSAC", "make"]
+__all__ = [
+    "CONTENDERS",
+    "DBSAC",
+    "ConcatExtractor",
+    "ConcatPolicy",
+    "ConcatSAC",
+    "DBPolicy",
+    "DrQSAC",
+    "MuMMIPolicy",
+    "MuMMISAC",
+    "PoEExtractor",
+    "VanillaSAC",
+    "make",
+]

@@ -359,6 +359,10 @@ class ConcatSAC(SAC):
             next_v = (next_q - ent_coef * next_log_prob.reshape(-1, 1)).view(self.target_augmentations, -1, 1).mean(dim=0)
             return rewards + (1 - dones) * discounts * next_v
 
+    def _encode(self, inputs: dict[str, th.Tensor]) -> th.Tensor:
+        """The online features of the (augmented, preprocessed) observations the critic loss sees."""
+        return self.policy.encoder(inputs)
+
     def _auxiliary_loss(
         self, features: th.Tensor, actions: th.Tensor, next_inputs: dict[str, th.Tensor], metrics: dict[str, list[th.Tensor]]
     ) -> th.Tensor | None:
@@ -390,7 +394,7 @@ class ConcatSAC(SAC):
             next_inputs = self._augmented(data.next_observations, self.target_augmentations)  # type: ignore[arg-type]
             target_q = self._target_q(next_inputs, data.rewards, data.dones, discounts, ent_coef)
             # M augmented copies of the observation in one batch; the first copy also feeds the actor.
-            features = policy.encoder(self._augmented(data.observations, n_q))  # type: ignore[arg-type]
+            features = self._encode(self._augmented(data.observations, n_q))  # type: ignore[arg-type]
             current_q = policy.q_values(features, _repeat(data.actions, n_q))
             # SAC-AE's critic loss (sum over the Q networks of their MSE), averaged over the M copies (DrQ).
             critic_loss = (current_q - _repeat(target_q, n_q)).pow(2).mean(dim=0).sum()

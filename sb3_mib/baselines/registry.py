@@ -20,6 +20,7 @@ from stable_baselines3.common.type_aliases import GymEnv
 
 from sb3_mib.baselines.db_sac import DBSAC
 from sb3_mib.baselines.drq_sac import DrQSAC
+from sb3_mib.baselines.mummi_sac import MuMMISAC
 from sb3_mib.baselines.vanilla_sac import VanillaSAC
 from sb3_mib.mib.sac import SAC
 
@@ -50,6 +51,7 @@ CONTENDERS: dict[str, Contender] = {
     ),
     "drq_sac": Contender(DrQSAC, {"policy": "ConcatPolicy"}, "DrQ", "drq_sac"),
     "db_sac": Contender(DBSAC, {"policy": "DBPolicy"}, "DB", "db_sac"),
+    "mummi_sac": Contender(MuMMISAC, {"policy": "MuMMIPolicy"}, "MuMMI (on SAC)", "mummi_sac"),
 }
 
 
