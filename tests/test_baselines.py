@@ -133,6 +133,10 @@ def test_baseline_trains_saves_and_loads(name, tmp_path):
         assert getattr(loaded, attribute) == getattr(model, attribute)
     for a, b in zip(model.policy.state_dict().values(), loaded.policy.state_dict().values(), strict=True):
         assert th.equal(a, b)
+    if model.auxiliary_optimizer is not None:  # DB's and MuMMI's optimizer state travels with the model
+        saved, restored = model.auxiliary_optimizer.state_dict()["state"], loaded.auxiliary_optimizer.state_dict()["state"]
+        assert saved.keys() == restored.keys() and saved
+        assert all(th.equal(saved[i]["exp_avg"], restored[i]["exp_avg"]) for i in saved)
     obs = model.replay_buffer.sample(8).observations
     obs_np = {key: value.cpu().numpy() for key, value in obs.items()}
     assert np.array_equal(model.predict(obs_np, deterministic=True)[0], loaded.predict(obs_np, deterministic=True)[0])
@@ -381,6 +385,7 @@ def test_bad_arguments_get_clear_errors():
     ],
 )
 def test_zoo_registration_and_yaml(algo, algorithm, policy):
+    pytest.importorskip("rl_zoo3")
     from rl_zoo3.utils import ALGOS
 
     from sb3_mib.zoo import hyperparams_path, register

@@ -1,4 +1,4 @@
-"""What the paper's concatenation baselines share: the encoders concatenated, the SAC-AE actor/critic, one train loop.
+"""What the paper's baselines share: per-modality encoders concatenated, the SAC-AE actor/critic, one train loop.
 
 The paper (Appendix "Baseline Implementation") builds Vanilla SAC, DrQ and DB the same way: SAC-AE's conv
 encoder for the image and MIB's 2-layer MLP for the proprioception, their codes CONCATENATED (no fusion MLP, no
@@ -12,6 +12,10 @@ the critic trains the encoders, the actor sees s_t detached, targets by EMA), ge
 (Yarats et al. 2021, Algorithm 1): the target Q is the mean over ``target_augmentations`` (K) random shifts of
 the next observation, and the Q loss the mean over ``q_augmentations`` (M) random shifts of the observation.
 K = M = 1 is plain SAC-AE-style SAC. Both sets of augmented copies go through the encoders as one batch.
+
+Two hooks let a baseline add its representation learning without a second train loop: ``_encode`` (how the
+critic's features are computed; MuMMI fuses its experts there) and ``_auxiliary_loss`` (a loss minimised by
+``auxiliary_optimizer`` over ``_auxiliary_params`` from the same forward pass; DB and MuMMI).
 
 One simplification shared with MIB (as DrQ-v2): the actor uses the critic's encoder, detached as a whole. SAC-AE
 and DrQ tie only the conv layers and let the actor loss train the actor's own copy of the encoder's Linear +
@@ -211,10 +215,10 @@ def _repeat(tensor: th.Tensor, copies: int) -> th.Tensor:
 
 
 class ConcatSAC(SAC):
-    """SAC-AE-style SAC on :class:`ConcatPolicy`, with DrQ's K/M averaging as an option (no auxiliary loss).
+    """SAC-AE-style SAC on :class:`ConcatPolicy`, with DrQ's K/M averaging as an option; no auxiliary loss here.
 
     Defaults are the paper's SAC settings (those of :class:`sb3_mib.SAC`); the MIB arguments (``kl_coef``, ...)
-    do not exist here.
+    do not exist here. Subclasses add a representation loss through :meth:`_auxiliary_loss`.
 
     :param target_augmentations: K, the number of random shifts of the next observation whose targets are averaged
     :param q_augmentations: M, the number of random shifts of the observation whose Q losses are averaged

@@ -5,6 +5,9 @@ A grid script builds any of them the same way::
     from sb3_mib.baselines.registry import make
     model = make("drq_sac", env, batch_size=128, seed=0)   # or "mib_non_kl", "vanilla_sac", ...
 
+Names: ``mib``, ``mib_non_kl``, ``mib_non_loss``, ``mib_non_img``, ``mib_non_prop`` (sb3_mib.SAC),
+``vanilla_sac``, ``vanilla_sac_shift``, ``drq_sac``, ``db_sac``, ``mummi_sac`` (sb3_mib.baselines).
+
 ``CONTENDERS[name]`` holds the algorithm class, the constructor arguments that make it that contender, the
 paper's label and the rl-zoo3 algorithm that trains and loads it (the ablations are ``mib_sac`` runs with one
 switch changed, e.g. ``-params kl_coef:0.0``).
