@@ -40,7 +40,6 @@ from stable_baselines3.sac.policies import SACPolicy
 from torch import nn
 
 from sb3_mib.augment import random_shift
-from sb3_mib.buffers import FrameStackReplayBuffer
 from sb3_mib.encoders import ConvEncoder, VectorEncoder, _check_image_space, _check_vector_space, sac_ae_weight_init
 from sb3_mib.mib.policies import MIBActor
 from sb3_mib.mib.sac import SAC
@@ -230,6 +229,7 @@ class ConcatSAC(SAC):
     """
 
     policy_aliases: ClassVar[dict[str, type[BasePolicy]]] = {"ConcatPolicy": ConcatPolicy}
+    frame_once_policies: ClassVar[tuple[type[BasePolicy], ...]] = (ConcatPolicy,)
     policy: ConcatPolicy  # type: ignore[assignment]
     # Adam betas of the temperature: SAC-AE's (beta1 = 0.5); DrQ keeps Adam's defaults.
     temperature_betas: ClassVar[tuple[float, float]] = (0.5, 0.999)
@@ -307,17 +307,6 @@ class ConcatSAC(SAC):
         )
         if _init_setup_model:
             self._setup_model()
-
-    def _choose_replay_buffer(self) -> None:
-        """Store each frame once (FrameStackReplayBuffer) when the env says how it stacks its frames, as MIB does."""
-        if self.replay_buffer_class is not None or self.env is None or not issubclass(self.policy_class, ConcatPolicy):
-            return
-        try:
-            frame_stacks = self.env.get_attr("frame_stack")
-        except AttributeError:
-            return
-        self.replay_buffer_class = FrameStackReplayBuffer
-        self.replay_buffer_kwargs = {"frame_stack": int(frame_stacks[0]), **self.replay_buffer_kwargs}
 
     def _setup_model(self) -> None:
         super()._setup_model()  # SB3's setup (sb3_mib.SAC adds nothing for a non-MIB policy)

@@ -52,6 +52,8 @@ class SAC(SB3SAC):
 
     policy_aliases: ClassVar[dict[str, type[BasePolicy]]] = {**SB3SAC.policy_aliases, "MIBPolicy": MIBPolicy}
     policy: MIBPolicy  # type: ignore[assignment]
+    # Policies for which the frame-once replay buffer is the default (subclasses name their own).
+    frame_once_policies: ClassVar[tuple[type[BasePolicy], ...]] = (MIBPolicy,)
     mib_optimizer: th.optim.Adam | None
 
     def __init__(
@@ -146,7 +148,11 @@ class SAC(SB3SAC):
 
     def _choose_replay_buffer(self) -> None:
         """Store each frame once (FrameStackReplayBuffer) when the env says how it stacks its frames."""
-        if self.replay_buffer_class is not None or self.env is None or not issubclass(self.policy_class, MIBPolicy):
+        if (
+            self.replay_buffer_class is not None
+            or self.env is None
+            or not issubclass(self.policy_class, self.frame_once_policies)
+        ):
             return
         try:
             frame_stacks = self.env.get_attr("frame_stack")
