@@ -100,6 +100,48 @@ def _check_vector_space(key: str, space: spaces.Space) -> spaces.Box:
     return space
 
 
+def modality_encoders(
+    observation_space: spaces.Space,
+    image_keys: Sequence[str],
+    vector_keys: Sequence[str],
+    feature_dim: int = 50,
+    vector_hidden_dim: int = 512,
+) -> nn.ModuleDict:
+    """One encoder per key, after checking the keys against the space: what every multimodal extractor starts with.
+
+    :param observation_space: a ``spaces.Dict`` holding at least the named keys
+    :param image_keys: keys of uint8 channel-first images (a :class:`ConvEncoder` each)
+    :param vector_keys: keys of 1-D vectors (a :class:`VectorEncoder` each)
+    :param feature_dim: size of each per-modality code c_t (50)
+    :param vector_hidden_dim: hidden width of the vector encoders (512)
+    :return: key -> encoder, image keys first; raises ``ValueError`` naming the problem and the fix
+    """
+    if not isinstance(observation_space, spaces.Dict):
+        raise ValueError(
+            f"A multimodal extractor needs a Dict observation space (e.g. {{'image', 'proprio'}}); got {observation_space}."
+        )
+    image_keys, vector_keys = tuple(image_keys), tuple(vector_keys)
+    if not image_keys and not vector_keys:
+        raise ValueError("A multimodal extractor needs at least one image key or vector key.")
+    for key in image_keys + vector_keys:
+        if key not in observation_space.spaces:
+            kind = "image_keys" if key in image_keys else "vector_keys"
+            raise ValueError(
+                f"The observation has no key {key!r} (it has {sorted(observation_space.spaces)}). "
+                f"Pass {kind}=(...) naming your keys, or {kind}=() to leave that modality out."
+            )
+        if isinstance(observation_space[key], spaces.Dict):
+            raise ValueError(f"Key {key!r} holds a nested Dict space; flatten it into top-level keys first.")
+    encoders = nn.ModuleDict()
+    for key in image_keys:
+        encoders[key] = ConvEncoder(_check_image_space(key, observation_space[key]), feature_dim)
+    for key in vector_keys:
+        encoders[key] = VectorEncoder(
+            _check_vector_space(key, observation_space[key]).shape[0], feature_dim, vector_hidden_dim
+        )
+    return encoders
+
+
 class MIBExtractor(BaseFeaturesExtractor):
     """The MIB model's encoders as an SB3 features extractor for Dict observations.
 
@@ -130,31 +172,9 @@ class MIBExtractor(BaseFeaturesExtractor):
         fusion_hidden_dim: int = 1024,
     ):
         super().__init__(observation_space, features_dim)
-        if not isinstance(observation_space, spaces.Dict):
-            raise ValueError(
-                f"MIBExtractor needs a Dict observation space (e.g. {{'image', 'proprio'}}); got {observation_space}."
-            )
-        image_keys, vector_keys = tuple(image_keys), tuple(vector_keys)
-        if not image_keys and not vector_keys:
-            raise ValueError("MIBExtractor needs at least one image key or vector key.")
-        for key in image_keys + vector_keys:
-            if key not in observation_space.spaces:
-                kind = "image_keys" if key in image_keys else "vector_keys"
-                raise ValueError(
-                    f"The observation has no key {key!r} (it has {sorted(observation_space.spaces)}). "
-                    f"Pass {kind}=(...) naming your keys, or {kind}=() to leave that modality out."
-                )
-            if isinstance(observation_space[key], spaces.Dict):
-                raise ValueError(f"Key {key!r} holds a nested Dict space; flatten it into top-level keys first.")
-        self.image_keys, self.vector_keys = image_keys, vector_keys
+        self.encoders = modality_encoders(observation_space, image_keys, vector_keys, encoder_feature_dim, vector_hidden_dim)
+        self.image_keys, self.vector_keys = tuple(image_keys), tuple(vector_keys)
         self.latent_dim = latent_dim
-
-        self.encoders = nn.ModuleDict()
-        for key in image_keys:
-            self.encoders[key] = ConvEncoder(_check_image_space(key, observation_space[key]), encoder_feature_dim)
-        for key in vector_keys:
-            space = _check_vector_space(key, observation_space[key])
-            self.encoders[key] = VectorEncoder(space.shape[0], encoder_feature_dim, vector_hidden_dim)
         joint_input_dim = encoder_feature_dim * len(self.encoders)
         self.fusion = nn.Sequential(
             nn.Linear(joint_input_dim, fusion_hidden_dim), nn.ReLU(), nn.Linear(fusion_hidden_dim, features_dim)

@@ -40,7 +40,7 @@ from stable_baselines3.sac.policies import SACPolicy
 from torch import nn
 
 from sb3_mib.augment import random_shift
-from sb3_mib.encoders import ConvEncoder, VectorEncoder, _check_image_space, _check_vector_space, sac_ae_weight_init
+from sb3_mib.encoders import modality_encoders, sac_ae_weight_init
 from sb3_mib.mib.policies import MIBActor
 from sb3_mib.mib.sac import SAC
 
@@ -63,29 +63,10 @@ class ConcatExtractor(BaseFeaturesExtractor):
         encoder_feature_dim: int = 50,
         vector_hidden_dim: int = 512,
     ):
-        if not isinstance(observation_space, spaces.Dict):
-            raise ValueError(
-                f"ConcatExtractor needs a Dict observation space (e.g. {{'image', 'proprio'}}); got {observation_space}."
-            )
-        image_keys, vector_keys = tuple(image_keys), tuple(vector_keys)
-        if not image_keys and not vector_keys:
-            raise ValueError("ConcatExtractor needs at least one image key or vector key.")
-        # The same key checks as MIBExtractor, with the same messages.
-        for key in image_keys + vector_keys:
-            if key not in observation_space.spaces:
-                kind = "image_keys" if key in image_keys else "vector_keys"
-                raise ValueError(
-                    f"The observation has no key {key!r} (it has {sorted(observation_space.spaces)}). "
-                    f"Pass {kind}=(...) naming your keys, or {kind}=() to leave that modality out."
-                )
-        super().__init__(observation_space, encoder_feature_dim * (len(image_keys) + len(vector_keys)))
-        self.image_keys, self.vector_keys = image_keys, vector_keys
-        self.encoders = nn.ModuleDict()
-        for key in image_keys:
-            self.encoders[key] = ConvEncoder(_check_image_space(key, observation_space[key]), encoder_feature_dim)
-        for key in vector_keys:
-            space = _check_vector_space(key, observation_space[key])
-            self.encoders[key] = VectorEncoder(space.shape[0], encoder_feature_dim, vector_hidden_dim)
+        encoders = modality_encoders(observation_space, image_keys, vector_keys, encoder_feature_dim, vector_hidden_dim)
+        super().__init__(observation_space, encoder_feature_dim * len(encoders))
+        self.image_keys, self.vector_keys = tuple(image_keys), tuple(vector_keys)
+        self.encoders = encoders
         self.apply(sac_ae_weight_init)
 
     def forward(self, observations: dict[str, th.Tensor]) -> th.Tensor:  # type: ignore[override]
