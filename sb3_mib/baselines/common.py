@@ -36,12 +36,11 @@ from stable_baselines3.common.policies import BasePolicy
 from stable_baselines3.common.torch_layers import BaseFeaturesExtractor
 from stable_baselines3.common.type_aliases import GymEnv, Schedule
 from stable_baselines3.common.utils import polyak_update
-from stable_baselines3.sac.policies import SACPolicy
 from torch import nn
 
 from sb3_mib.augment import random_shift
 from sb3_mib.encoders import modality_encoders, sac_ae_weight_init
-from sb3_mib.mib.policies import MIBActor
+from sb3_mib.mib.policies import SharedEncoderPolicy
 from sb3_mib.mib.sac import SAC
 
 
@@ -74,31 +73,16 @@ class ConcatExtractor(BaseFeaturesExtractor):
         return th.cat([encoder(observations[key]) for key, encoder in self.encoders.items()], dim=1)
 
 
-class ConcatPolicy(SACPolicy):
+class ConcatPolicy(SharedEncoderPolicy):
     """SAC-AE's actor and critic on concatenated codes; train it with :class:`ConcatSAC` (or a subclass).
 
     The critic (and its optimizer) owns the encoder; the actor shares it but its optimizer holds only the
     actor's own layers, and :class:`ConcatSAC` feeds it detached features.
 
-    :param observation_space: a Dict space with the image and vector keys named in ``features_extractor_kwargs``
-    :param action_space: a Box action space
-    :param lr_schedule: learning-rate schedule of the actor and the critic (which also trains the encoders)
-    :param net_arch: hidden layers of the actor and of each Q network ([1024, 1024] as SAC-AE)
-    :param activation_fn: activation of the actor and critic MLPs
-    :param log_std_bounds: bounds of the actor's log standard deviation ((-10, 2) as SAC-AE)
     :param features_extractor_class: the encoder class (:class:`ConcatExtractor` or a subclass)
-    :param features_extractor_kwargs: its arguments
-    :param image_keys: shortcut for ``features_extractor_kwargs["image_keys"]``
-    :param vector_keys: shortcut for ``features_extractor_kwargs["vector_keys"]``
-    :param normalize_images: divide images by 255 (SB3's preprocessing)
-    :param optimizer_class: optimizer of the actor and the critic
-    :param optimizer_kwargs: its extra arguments (default for Adam: ``{"fused": True}``, as MIBPolicy)
-    :param n_critics: number of Q networks (2)
-    :param share_features_extractor: must stay True: actor and critic share one encoder
-    :param kwargs: other :class:`SACPolicy` arguments
+    :param kwargs: :class:`~sb3_mib.mib.policies.SharedEncoderPolicy`'s arguments (``net_arch``, ``image_keys``, ...)
     """
 
-    actor: MIBActor
     encoder: ConcatExtractor
 
     def __init__(
@@ -106,88 +90,17 @@ class ConcatPolicy(SACPolicy):
         observation_space: spaces.Space,
         action_space: spaces.Box,
         lr_schedule: Schedule,
-        net_arch: list[int] | dict[str, list[int]] | None = None,
-        activation_fn: type[nn.Module] = nn.ReLU,
-        log_std_bounds: tuple[float, float] = (-10.0, 2.0),
         features_extractor_class: type[BaseFeaturesExtractor] = ConcatExtractor,
-        features_extractor_kwargs: dict[str, Any] | None = None,
-        image_keys: tuple[str, ...] | list[str] | None = None,
-        vector_keys: tuple[str, ...] | list[str] | None = None,
-        normalize_images: bool = True,
-        optimizer_class: type[th.optim.Optimizer] = th.optim.Adam,
-        optimizer_kwargs: dict[str, Any] | None = None,
-        n_critics: int = 2,
-        share_features_extractor: bool = True,
         **kwargs: Any,
     ):
-        if not isinstance(observation_space, spaces.Dict):
-            raise ValueError(
-                f"ConcatPolicy needs a Dict observation space with image and vector keys; got {observation_space}."
-            )
-        if kwargs.get("use_sde"):
-            raise ValueError("ConcatPolicy does not support gSDE (use_sde=True): its actor bounds log-std as SAC-AE does.")
-        if not share_features_extractor:
-            raise ValueError(
-                "ConcatPolicy shares one encoder between actor and critic: share_features_extractor must be True."
-            )
-        features_extractor_kwargs = dict(features_extractor_kwargs or {})
-        if image_keys is not None:
-            features_extractor_kwargs["image_keys"] = tuple(image_keys)
-        if vector_keys is not None:
-            features_extractor_kwargs["vector_keys"] = tuple(vector_keys)
-        self.log_std_bounds = (float(log_std_bounds[0]), float(log_std_bounds[1]))
         super().__init__(
-            observation_space,
-            action_space,
-            lr_schedule,
-            net_arch=[1024, 1024] if net_arch is None else net_arch,
-            activation_fn=activation_fn,
-            features_extractor_class=features_extractor_class,
-            features_extractor_kwargs=features_extractor_kwargs,
-            normalize_images=normalize_images,
-            optimizer_class=optimizer_class,
-            optimizer_kwargs={"fused": True}
-            if optimizer_kwargs is None and optimizer_class is th.optim.Adam
-            else optimizer_kwargs,
-            n_critics=n_critics,
-            share_features_extractor=True,
-            **kwargs,
+            observation_space, action_space, lr_schedule, features_extractor_class=features_extractor_class, **kwargs
         )
-
-    def _build(self, lr_schedule: Schedule) -> None:
-        self.actor = self.make_actor()
-        self.encoder = self.actor.features_extractor  # type: ignore[assignment]
-        # The actor sees the features detached: its optimizer holds the actor's own layers only.
-        actor_parameters = [p for n, p in self.actor.named_parameters() if not n.startswith("features_extractor.")]
-        self.actor.optimizer = self.optimizer_class(actor_parameters, lr=lr_schedule(1), **self.optimizer_kwargs)  # type: ignore[call-arg]
-        # The critic loss trains the Q networks and the encoder (SAC-AE).
-        self.critic = self.make_critic(features_extractor=self.encoder)
-        self.critic.optimizer = self.optimizer_class(self.critic.parameters(), lr=lr_schedule(1), **self.optimizer_kwargs)  # type: ignore[call-arg]
-        # The critic target holds its own copy of the encoder: the target encoder, moved by EMA.
-        self.critic_target = self.make_critic(features_extractor=None)
-        self.critic_target.load_state_dict(self.critic.state_dict())
-        self.critic_target.set_training_mode(False)
-        self.critic_target.requires_grad_(False)
-
-    def make_actor(self, features_extractor: Any = None) -> MIBActor:
-        actor_kwargs = self._update_features_extractor(self.actor_kwargs, features_extractor)
-        return MIBActor(**actor_kwargs, log_std_bounds=self.log_std_bounds).to(self.device)
-
-    def _get_constructor_parameters(self) -> dict[str, Any]:
-        data = super()._get_constructor_parameters()
-        data["log_std_bounds"] = self.log_std_bounds
-        return data
 
     @property
     def target_encoder(self) -> ConcatExtractor:
         """The EMA copy of the encoder, used on next observations."""
         return self.critic_target.features_extractor  # type: ignore[return-value]
-
-    def q_values(self, features: th.Tensor, actions: th.Tensor, target: bool = False) -> th.Tensor:
-        """``[B, n_critics]`` Q-values of given features (online or target Q networks)."""
-        critic = self.critic_target if target else self.critic
-        q_input = th.cat([features, actions], dim=1)
-        return th.cat([q_net(q_input) for q_net in critic.q_networks], dim=1)
 
 
 def _repeat(tensor: th.Tensor, copies: int) -> th.Tensor:

@@ -27,6 +27,7 @@ from typing import Any
 import torch as th
 from gymnasium import spaces
 from stable_baselines3.common.preprocessing import get_action_dim
+from stable_baselines3.common.torch_layers import BaseFeaturesExtractor
 from stable_baselines3.common.type_aliases import PyTorchObs, Schedule
 from stable_baselines3.sac.policies import Actor, SACPolicy
 from torch import nn
@@ -69,30 +70,34 @@ class MIBActor(Actor):
         return self.action_dist.log_prob_from_params(mean_actions, log_std, **kwargs)
 
 
-class MIBPolicy(SACPolicy):
-    """SAC policy on the MIB joint representation; train it with :class:`sb3_mib.SAC`.
+class SharedEncoderPolicy(SACPolicy):
+    """SAC-AE's routing on one shared encoder: the critic loss trains the encoder, the actor sees its features detached.
+
+    The actor's optimizer holds only the actor's own layers; the critic's holds the Q networks and the encoder
+    (minus ``critic_excluded_prefixes``); the critic target keeps its own EMA copy of the encoder, the target
+    encoder. :class:`MIBPolicy` and the baselines' ``ConcatPolicy`` add only their extractor and heads.
 
     :param observation_space: a Dict space with the image and vector keys named in ``features_extractor_kwargs``
     :param action_space: a Box action space
-    :param lr_schedule: learning-rate schedule of the actor and the critic (which also trains the encoders)
+    :param lr_schedule: learning-rate schedule of the actor and the critic (which also trains the encoder)
     :param net_arch: hidden layers of the actor and of each Q network ([1024, 1024] as SAC-AE)
     :param activation_fn: activation of the actor and critic MLPs
-    :param log_std_bounds: bounds of the actor's log standard deviation
-    :param features_extractor_class: the encoder class (:class:`MIBExtractor` or a subclass)
+    :param log_std_bounds: bounds of the actor's log standard deviation ((-10, 2) as SAC-AE)
+    :param features_extractor_class: the encoder class
     :param features_extractor_kwargs: its arguments, e.g. ``{"image_keys": ()}`` for the Non-Img ablation
     :param image_keys: shortcut for ``features_extractor_kwargs["image_keys"]``
     :param vector_keys: shortcut for ``features_extractor_kwargs["vector_keys"]``
-    :param projection_hidden_dim: hidden width of the projection head l_delta (1024)
     :param normalize_images: divide images by 255 (SB3's preprocessing)
     :param optimizer_class: optimizer of the actor and the critic
     :param optimizer_kwargs: its extra arguments (default for Adam: ``{"fused": True}``, one kernel per step)
     :param n_critics: number of Q networks (2)
-    :param share_features_extractor: must stay True: actor and critic share the MIB encoder
-    :param kwargs: other :class:`SACPolicy` arguments (``use_sde``, ``log_std_init``, ...)
+    :param share_features_extractor: must stay True: actor and critic share one encoder
+    :param kwargs: other :class:`SACPolicy` arguments (``log_std_init``, ...)
     """
 
     actor: MIBActor
-    encoder: MIBExtractor
+    # Parameter-name prefixes of the critic that its optimizer leaves out (e.g. MIB's stochastic encoder).
+    critic_excluded_prefixes: tuple[str, ...] = ()
 
     def __init__(
         self,
@@ -102,11 +107,10 @@ class MIBPolicy(SACPolicy):
         net_arch: list[int] | dict[str, list[int]] | None = None,
         activation_fn: type[nn.Module] = nn.ReLU,
         log_std_bounds: tuple[float, float] = (-10.0, 2.0),
-        features_extractor_class: type[MIBExtractor] = MIBExtractor,
+        features_extractor_class: type[BaseFeaturesExtractor] = MIBExtractor,
         features_extractor_kwargs: dict[str, Any] | None = None,
         image_keys: tuple[str, ...] | list[str] | None = None,
         vector_keys: tuple[str, ...] | list[str] | None = None,
-        projection_hidden_dim: int = 1024,
         normalize_images: bool = True,
         optimizer_class: type[th.optim.Optimizer] = th.optim.Adam,
         optimizer_kwargs: dict[str, Any] | None = None,
@@ -114,29 +118,21 @@ class MIBPolicy(SACPolicy):
         share_features_extractor: bool = True,
         **kwargs: Any,
     ):
+        name = type(self).__name__
         if not isinstance(observation_space, spaces.Dict):
-            raise ValueError(
-                f"MIBPolicy needs a Dict observation space with an image and a vector key; got {observation_space}."
-            )
+            raise ValueError(f"{name} needs a Dict observation space with an image and a vector key; got {observation_space}.")
         if kwargs.get("use_sde"):
-            raise ValueError("MIBPolicy does not support gSDE (use_sde=True): its actor bounds log-std as SAC-AE does.")
+            raise ValueError(f"{name} does not support gSDE (use_sde=True): its actor bounds log-std as SAC-AE does.")
         if not share_features_extractor:
-            raise ValueError(
-                "MIBPolicy shares one MIB encoder between actor and critic: share_features_extractor must be True."
-            )
-        if not building_for_mib.get():
-            warnings.warn(
-                "MIBPolicy is being built outside sb3_mib.SAC: the MIB objective (KL + InfoNCE) is NOT trained there, "
-                "and the encoders are routed as SB3's SAC does. Use `from sb3_mib import SAC` to train MIB.",
-                stacklevel=2,
-            )
+            raise ValueError(f"{name} shares one encoder between actor and critic: share_features_extractor must be True.")
         features_extractor_kwargs = dict(features_extractor_kwargs or {})
         if image_keys is not None:
             features_extractor_kwargs["image_keys"] = tuple(image_keys)
         if vector_keys is not None:
             features_extractor_kwargs["vector_keys"] = tuple(vector_keys)
+        if optimizer_kwargs is None and optimizer_class is th.optim.Adam:
+            optimizer_kwargs = {"fused": True}
         self.log_std_bounds = (float(log_std_bounds[0]), float(log_std_bounds[1]))
-        self.projection_hidden_dim = projection_hidden_dim
         super().__init__(
             observation_space,
             action_space,
@@ -147,9 +143,7 @@ class MIBPolicy(SACPolicy):
             features_extractor_kwargs=features_extractor_kwargs,
             normalize_images=normalize_images,
             optimizer_class=optimizer_class,
-            optimizer_kwargs={"fused": True}
-            if optimizer_kwargs is None and optimizer_class is th.optim.Adam
-            else optimizer_kwargs,
+            optimizer_kwargs=optimizer_kwargs,
             n_critics=n_critics,
             share_features_extractor=True,
             **kwargs,
@@ -157,23 +151,78 @@ class MIBPolicy(SACPolicy):
 
     def _build(self, lr_schedule: Schedule) -> None:
         self.actor = self.make_actor()
-        assert isinstance(self.actor.features_extractor, MIBExtractor), "features_extractor_class must subclass MIBExtractor"
         self.encoder = self.actor.features_extractor
-        # The actor sees j_t detached: its optimizer holds the actor's own layers only.
-        self.actor.optimizer = self.optimizer_class(
-            self._without_encoder(self.actor),
-            lr=lr_schedule(1),
-            **self.optimizer_kwargs,  # type: ignore[call-arg]
-        )
+        # The actor sees the features detached: its optimizer holds the actor's own layers only.
+        actor_parameters = [p for n, p in self.actor.named_parameters() if not n.startswith("features_extractor.")]
+        self.actor.optimizer = self.optimizer_class(actor_parameters, lr=lr_schedule(1), **self.optimizer_kwargs)  # type: ignore[call-arg]
         self.critic = self.make_critic(features_extractor=self.encoder)
-        # The critic loss trains the encoders up to j_t (SAC-AE), not the stochastic encoder.
-        critic_parameters = [p for n, p in self.critic.named_parameters() if not n.startswith("features_extractor.stochastic")]
+        # The critic loss trains the Q networks and the encoder (SAC-AE).
+        critic_parameters = [p for n, p in self.critic.named_parameters() if not n.startswith(self.critic_excluded_prefixes)]
         self.critic.optimizer = self.optimizer_class(critic_parameters, lr=lr_schedule(1), **self.optimizer_kwargs)  # type: ignore[call-arg]
-        # The critic target has its own copy of the whole encoder (up to z): the paper's target encoders.
+        # The critic target keeps its own copy of the whole encoder: the target encoder, moved by EMA.
         self.critic_target = self.make_critic(features_extractor=None)
         self.critic_target.load_state_dict(self.critic.state_dict())
         self.critic_target.set_training_mode(False)
+        self.critic_target.requires_grad_(False)
 
+    def make_actor(self, features_extractor: Any = None) -> MIBActor:
+        actor_kwargs = self._update_features_extractor(self.actor_kwargs, features_extractor)
+        return MIBActor(**actor_kwargs, log_std_bounds=self.log_std_bounds).to(self.device)
+
+    def _get_constructor_parameters(self) -> dict[str, Any]:
+        data = super()._get_constructor_parameters()
+        data["log_std_bounds"] = self.log_std_bounds
+        return data
+
+    @property
+    def target_encoder(self) -> BaseFeaturesExtractor:
+        """The EMA copy of the encoder, used on next observations."""
+        return self.critic_target.features_extractor
+
+    def q_values(self, features: th.Tensor, actions: th.Tensor, target: bool = False) -> th.Tensor:
+        """``[B, n_critics]`` Q-values of given features (online or target Q networks)."""
+        critic = self.critic_target if target else self.critic
+        q_input = th.cat([features, actions], dim=1)
+        return th.cat([q_net(q_input) for q_net in critic.q_networks], dim=1)
+
+
+class MIBPolicy(SharedEncoderPolicy):
+    """SAC policy on the MIB joint representation, plus the MIB heads; train it with :class:`sb3_mib.SAC`.
+
+    The critic loss trains the encoders up to j_t, not the stochastic encoder d_psi (SAC-AE); the critic
+    target's encoder copy (up to z) is the paper's target encoder.
+
+    :param projection_hidden_dim: hidden width of the projection head l_delta (1024)
+    :param features_extractor_class: the encoder class (:class:`MIBExtractor` or a subclass)
+    :param kwargs: :class:`SharedEncoderPolicy`'s arguments (``net_arch``, ``image_keys``, ``vector_keys``, ...)
+    """
+
+    encoder: MIBExtractor
+    critic_excluded_prefixes = ("features_extractor.stochastic",)
+
+    def __init__(
+        self,
+        observation_space: spaces.Space,
+        action_space: spaces.Box,
+        lr_schedule: Schedule,
+        features_extractor_class: type[MIBExtractor] = MIBExtractor,
+        projection_hidden_dim: int = 1024,
+        **kwargs: Any,
+    ):
+        if not building_for_mib.get():
+            warnings.warn(
+                "MIBPolicy is being built outside sb3_mib.SAC: the MIB objective (KL + InfoNCE) is NOT trained there, "
+                "and the encoders are routed as SB3's SAC does. Use `from sb3_mib import SAC` to train MIB.",
+                stacklevel=2,
+            )
+        self.projection_hidden_dim = projection_hidden_dim
+        super().__init__(
+            observation_space, action_space, lr_schedule, features_extractor_class=features_extractor_class, **kwargs
+        )
+
+    def _build(self, lr_schedule: Schedule) -> None:
+        super()._build(lr_schedule)
+        assert isinstance(self.encoder, MIBExtractor), "features_extractor_class must subclass MIBExtractor"
         latent_dim = self.encoder.latent_dim
         self.prediction_head = nn.Linear(latent_dim + get_action_dim(self.action_space), latent_dim)
         self.projection_head = nn.Sequential(
@@ -183,19 +232,10 @@ class MIBPolicy(SACPolicy):
         self.projection_head.apply(sac_ae_weight_init)
         self.projection_head_target = copy.deepcopy(self.projection_head).requires_grad_(False)
         self.score_weight = nn.Parameter(th.rand(latent_dim, latent_dim))  # CURL's initialisation of W
-        self.critic_target.requires_grad_(False)
-
-    def make_actor(self, features_extractor: Any = None) -> MIBActor:
-        actor_kwargs = self._update_features_extractor(self.actor_kwargs, features_extractor)
-        return MIBActor(**actor_kwargs, log_std_bounds=self.log_std_bounds).to(self.device)
-
-    @staticmethod
-    def _without_encoder(module: nn.Module) -> list[nn.Parameter]:
-        return [p for n, p in module.named_parameters() if not n.startswith("features_extractor.")]
 
     def _get_constructor_parameters(self) -> dict[str, Any]:
         data = super()._get_constructor_parameters()
-        data.update(log_std_bounds=self.log_std_bounds, projection_hidden_dim=self.projection_hidden_dim)
+        data["projection_hidden_dim"] = self.projection_hidden_dim
         return data
 
     @property
@@ -209,12 +249,6 @@ class MIBPolicy(SACPolicy):
         yield from self.prediction_head.parameters()
         yield from self.projection_head.parameters()
         yield self.score_weight
-
-    def q_values(self, features: th.Tensor, actions: th.Tensor, target: bool = False) -> th.Tensor:
-        """``[B, n_critics]`` Q-values of given features (online or target Q networks)."""
-        critic = self.critic_target if target else self.critic
-        q_input = th.cat([features, actions], dim=1)
-        return th.cat([q_net(q_input) for q_net in critic.q_networks], dim=1)
 
     def set_training_mode(self, mode: bool) -> None:
         super().set_training_mode(mode)
