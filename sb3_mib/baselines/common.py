@@ -30,8 +30,6 @@ from typing import Any, ClassVar
 
 import torch as th
 from gymnasium import spaces
-from stable_baselines3.common.buffers import ReplayBuffer
-from stable_baselines3.common.noise import ActionNoise
 from stable_baselines3.common.policies import BasePolicy
 from stable_baselines3.common.torch_layers import BaseFeaturesExtractor
 from stable_baselines3.common.type_aliases import GymEnv, Schedule
@@ -132,75 +130,23 @@ class ConcatSAC(SAC):
         self,
         policy: str | type[ConcatPolicy],
         env: GymEnv | str,
-        learning_rate: float | Schedule = 1e-3,
-        buffer_size: int = 100_000,
-        learning_starts: int = 1000,
-        batch_size: int = 128,
-        tau: float = 0.01,
-        gamma: float = 0.99,
-        train_freq: int | tuple[int, str] = 1,
-        gradient_steps: int = 1,
-        action_noise: ActionNoise | None = None,
-        replay_buffer_class: type[ReplayBuffer] | None = None,
-        replay_buffer_kwargs: dict[str, Any] | None = None,
-        optimize_memory_usage: bool = False,
-        n_steps: int = 1,
-        ent_coef: str | float = "auto_0.1",
-        target_update_interval: int = 2,
-        target_entropy: str | float = "auto",
-        stats_window_size: int = 100,
-        tensorboard_log: str | None = None,
-        policy_kwargs: dict[str, Any] | None = None,
-        verbose: int = 0,
-        seed: int | None = None,
-        device: th.device | str = "auto",
-        encoder_tau: float = 0.05,
-        actor_update_interval: int = 2,
         image_pad: int = 0,
         target_augmentations: int = 1,
         q_augmentations: int = 1,
-        _init_setup_model: bool = True,
+        **kwargs: Any,
     ):
         if target_augmentations < 1 or q_augmentations < 1:
             raise ValueError(
                 "target_augmentations (K) and q_augmentations (M) must be >= 1, "
                 f"got {target_augmentations} and {q_augmentations}."
             )
+        mib_arguments = sorted({"kl_coef", "mib_loss", "mib_learning_rate"} & set(kwargs))
+        if mib_arguments:
+            raise TypeError(f"{type(self).__name__} has no MIB objective: {', '.join(mib_arguments)} do not apply here.")
         self.target_augmentations = target_augmentations
         self.q_augmentations = q_augmentations
-        super().__init__(
-            policy,
-            env,
-            learning_rate=learning_rate,
-            buffer_size=buffer_size,
-            learning_starts=learning_starts,
-            batch_size=batch_size,
-            tau=tau,
-            gamma=gamma,
-            train_freq=train_freq,
-            gradient_steps=gradient_steps,
-            action_noise=action_noise,
-            replay_buffer_class=replay_buffer_class,
-            replay_buffer_kwargs=replay_buffer_kwargs,
-            optimize_memory_usage=optimize_memory_usage,
-            n_steps=n_steps,
-            ent_coef=ent_coef,
-            target_update_interval=target_update_interval,
-            target_entropy=target_entropy,
-            stats_window_size=stats_window_size,
-            tensorboard_log=tensorboard_log,
-            policy_kwargs=policy_kwargs,
-            verbose=verbose,
-            seed=seed,
-            device=device,
-            mib_loss=False,
-            encoder_tau=encoder_tau,
-            actor_update_interval=actor_update_interval,
-            image_pad=image_pad,
-            _init_setup_model=False,
-        )
-        if _init_setup_model:
-            self._setup_model()
+        # sb3_mib.SAC's constructor (the paper's SAC defaults), its MIB objective off.
+        super().__init__(policy, env, image_pad=image_pad, mib_loss=False, **kwargs)
 
     def _setup_model(self) -> None:
         super()._setup_model()  # SB3's setup (sb3_mib.SAC adds nothing for a non-MIB policy)
