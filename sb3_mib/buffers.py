@@ -423,12 +423,13 @@ class FrameStackReplayBuffer(DictReplayBuffer):
         obs, next_obs = {}, {}
         for key in self.image_keys:
             frames, k = self.frames[key], self.frame_stack[key]
-            # (B, k) frame indices; the gather is C-contiguous, so the reshape to (B, k * c, H, W) is a free view
-            first = self.stack_starts[key][batch_inds, env_indices][:, None] + np.arange(k)
-            column = env_indices[:, None]
+            # obs and next_obs share k - 1 frames: gather the k + 1 frames once, as (B, k + 1, c, H, W). Each slice's
+            # frames stay adjacent in memory, so the reshape to (B, k * c, H, W) is a free view.
+            window = self.stack_starts[key][batch_inds, env_indices][:, None] + np.arange(k + 1)
+            gathered = frames[window % len(frames), env_indices[:, None]]
             shape = (len(batch_inds), *self.obs_shape[key])  # type: ignore[index]
-            obs[key] = frames[first % len(frames), column].reshape(shape)
-            next_obs[key] = frames[(first + 1) % len(frames), column].reshape(shape)
+            obs[key] = gathered[:, :k].reshape(shape)
+            next_obs[key] = gathered[:, 1:].reshape(shape)
         for key in self.observations.keys():
             obs[key] = self.observations[key][batch_inds, env_indices]
             next_obs[key] = self.next_observations[key][batch_inds, env_indices]
