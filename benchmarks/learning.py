@@ -1,0 +1,242 @@
+"""The learning benchmark: methods x tasks x seeds, each run evaluated every N environment steps.
+
+    python benchmarks/learning.py --profile cpu-small                   # MIB and Vanilla SAC, ~1 h on 2 CPU cores
+    python benchmarks/learning.py --profile paper --ray-address auto    # the paper's grid, spread over a Ray cluster
+    python benchmarks/learning.py --profile paper --methods mib db_sac --tasks sb3_mib/HurdleWalkerRun-v0 --seeds 0 1
+
+Writes into ``--out`` (default ``benchmarks/results/learning_<profile>/``): ``per_run/<method>/<task>/seed_<s>.json``
+(every evaluation's episode returns, the spec, the wall time), ``table.md`` (the paper's table of final returns,
+mean ± s.e. across seeds, beside a random policy's; then the IQM with a 95% stratified-bootstrap CI), one
+``curves_<task>.png`` per task (mean and 95% band across seeds, x in ENVIRONMENT steps) and ``summary.json``.
+Runs already in ``per_run/`` are skipped, so an interrupted grid is resumed by running the same command again.
+
+Profiles (budgets in ENVIRONMENT steps, agent steps x action repeat, the paper's unit):
+
+``paper``
+    SPEC.md's grid and hyperparameters: the 4 hurdle tasks, MIB, its 4 ablations and the 4 baselines, 5 seeds,
+    500K steps (Walker Walk, Ant) or 1M (Walker Run, Cheetah Run), evaluation every 10K steps over 10 episodes,
+    84x84 images rendered as in the paper, batch 128 (walker) or 512 (cheetah, ant). A GPU job: one run is about
+    a day of updates on 2 CPU cores.
+``cpu-small``
+    Sized to finish MIB and Vanilla SAC on Hurdle Walker Walk with 2 seeds in under 60 minutes on 2 CPU cores:
+    16K environment steps (8K agent steps; the paper uses 500K), evaluation every 4K steps over 10 episodes,
+    48x48 images with fast rendering (no shadows, reflections or multisampling), batch 64, 256-unit hidden
+    layers instead of 1024, 500 random steps instead of 1000, a 10K replay buffer (it holds the whole run).
+    The models, losses and every other hyperparameter are the paper's. Its numbers show that the methods learn
+    and how they compare early in training; they say nothing about the paper's 500K-step numbers.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import platform
+import shlex
+import sys
+import time
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+from sb3_mib.baselines.registry import CONTENDERS
+from sb3_mib.grid import RunSpec, iqm_table, paper_table, plot_curves, random_policy_returns, run_grid
+
+HURDLE_TASKS = (
+    "sb3_mib/HurdleWalkerWalk-v0",
+    "sb3_mib/HurdleWalkerRun-v0",
+    "sb3_mib/HurdleCheetahRun-v0",
+    "sb3_mib/AntEmpty-v0",
+)
+# The paper's nine: MIB, its ablations (Table "ablation"), the baselines (Table "performance").
+PAPER_METHODS = (
+    "mib", "mib_non_kl", "mib_non_loss", "mib_non_img", "mib_non_prop", "db_sac", "mummi_sac", "drq_sac", "vanilla_sac",
+)  # fmt: skip
+
+
+@dataclasses.dataclass
+class Profile:
+    """A benchmark's defaults: which runs, how long, and the constructor and env options they share."""
+
+    methods: tuple[str, ...]
+    tasks: tuple[str, ...]
+    seeds: tuple[int, ...]
+    env_steps: dict[str, int]
+    """Budget per task, in environment steps."""
+    eval_every: int
+    eval_episodes: int
+    env_kwargs: dict[str, Any]
+    overrides: dict[str, Any]
+    """Constructor arguments of every method."""
+    task_overrides: dict[str, dict[str, Any]]
+    """Per-task constructor arguments (the paper's batch sizes)."""
+
+
+def small_widths(method: str, hidden: int = 256) -> dict[str, Any]:
+    """policy_kwargs that shrink every hidden layer of ``method`` to ``hidden`` units (cpu-small)."""
+    extractor: dict[str, Any] = {"vector_hidden_dim": hidden}
+    policy: dict[str, Any] = {"net_arch": [hidden, hidden], "features_extractor_kwargs": extractor}
+    if method.startswith("mib"):
+        policy["projection_hidden_dim"] = hidden
+        extractor["fusion_hidden_dim"] = hidden
+    elif method == "db_sac":
+        policy["db_hidden_dim"] = hidden
+    elif method == "mummi_sac":
+        extractor["expert_hidden_dim"] = hidden
+    return policy
+
+
+PROFILES: dict[str, Profile] = {
+    "paper": Profile(
+        methods=PAPER_METHODS,
+        tasks=HURDLE_TASKS,
+        seeds=(0, 1, 2, 3, 4),
+        env_steps={
+            "sb3_mib/HurdleWalkerWalk-v0": 500_000,
+            "sb3_mib/HurdleWalkerRun-v0": 1_000_000,
+            "sb3_mib/HurdleCheetahRun-v0": 1_000_000,
+            "sb3_mib/AntEmpty-v0": 500_000,
+        },
+        eval_every=10_000,
+        eval_episodes=10,
+        env_kwargs={},
+        overrides={},
+        task_overrides={
+            "sb3_mib/HurdleWalkerWalk-v0": {"batch_size": 128},
+            "sb3_mib/HurdleWalkerRun-v0": {"batch_size": 128},
+            "sb3_mib/HurdleCheetahRun-v0": {"batch_size": 512},
+            "sb3_mib/AntEmpty-v0": {"batch_size": 512},
+        },
+    ),
+    "cpu-small": Profile(
+        methods=("mib", "vanilla_sac"),
+        tasks=("sb3_mib/HurdleWalkerWalk-v0",),
+        seeds=(0, 1),
+        env_steps={task: 16_000 for task in HURDLE_TASKS},
+        eval_every=4_000,
+        eval_episodes=10,
+        env_kwargs={"image_size": 48, "render_quality": "fast"},
+        overrides={"batch_size": 64, "learning_starts": 500, "buffer_size": 10_000},
+        task_overrides={},
+    ),
+}
+
+
+def grid_specs(
+    profile: Profile,
+    methods: Sequence[str],
+    tasks: Sequence[str],
+    seeds: Sequence[int],
+    env_steps: int | None = None,
+    eval_every: int | None = None,
+    eval_episodes: int | None = None,
+    device: str = "auto",
+    small: bool = False,
+) -> list[RunSpec]:
+    """The grid's runs, method-major so a partial grid already compares methods on the first task and seed.
+
+    :param small: shrink the hidden layers (the cpu-small profile)
+    """
+    specs = []
+    for method in methods:
+        for task in tasks:
+            overrides = {**profile.overrides, **profile.task_overrides.get(task, {})}
+            if small:
+                overrides["policy_kwargs"] = small_widths(method)
+            for seed in seeds:
+                specs.append(
+                    RunSpec(
+                        method,
+                        task,
+                        seed,
+                        env_steps=env_steps or profile.env_steps[task],
+                        eval_every=eval_every or profile.eval_every,
+                        eval_episodes=eval_episodes or profile.eval_episodes,
+                        env_kwargs=dict(profile.env_kwargs),
+                        overrides=overrides,
+                        device=device,
+                    )
+                )
+    return specs
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The command line."""
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--profile", choices=sorted(PROFILES), default="cpu-small", help="budgets and grid (cpu-small)")
+    parser.add_argument("--methods", nargs="+", choices=sorted(CONTENDERS), help="override the profile's methods")
+    parser.add_argument("--tasks", nargs="+", help="override the profile's tasks (env ids)")
+    parser.add_argument("--seeds", nargs="+", type=int, help="override the profile's seeds")
+    parser.add_argument("--env-steps", type=int, help="override the budget, in ENVIRONMENT steps")
+    parser.add_argument("--eval-every", type=int, help="override the evaluation period, in environment steps")
+    parser.add_argument("--eval-episodes", type=int, help="override the episodes per evaluation (10)")
+    parser.add_argument("--out", type=Path, help="grid folder (benchmarks/results/learning_<profile>/)")
+    parser.add_argument("--device", default="auto", help="torch device of every run (auto)")
+    ray = parser.add_mutually_exclusive_group()
+    ray.add_argument("--ray-address", help="run on this Ray cluster, one Ray task per run ('auto': this machine's)")
+    ray.add_argument("--ray-local", type=int, metavar="N", help="start a local Ray with N CPUs and run there")
+    parser.add_argument("--cpus-per-run", type=float, default=1.0, help="CPUs Ray reserves per run (1)")
+    parser.add_argument("--gpus-per-run", type=float, default=0.0, help="GPUs Ray reserves per run (0)")
+    parser.add_argument("--overwrite", action="store_true", help="rerun runs whose result is already written")
+    parser.add_argument("--progress", action="store_true", help="SB3's progress bar for in-process runs")
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
+    """Run the grid and write its table, curves and summary.
+
+    :param argv: arguments without the program name (default: ``sys.argv[1:]``)
+    :return: the summary written to ``summary.json``
+    """
+    args = build_parser().parse_args(argv)
+    profile = PROFILES[args.profile]
+    methods, tasks = tuple(args.methods or profile.methods), tuple(args.tasks or profile.tasks)
+    specs = grid_specs(
+        profile, methods, tasks, tuple(args.seeds if args.seeds is not None else profile.seeds),
+        args.env_steps, args.eval_every, args.eval_episodes, args.device, small=args.profile == "cpu-small",
+    )  # fmt: skip
+    out = args.out or Path(__file__).parent / "results" / f"learning_{args.profile}"
+    start = time.perf_counter()
+    results = run_grid(
+        specs, out, args.ray_address, args.ray_local, args.cpus_per_run, args.gpus_per_run, args.overwrite, args.progress
+    )
+    grid_seconds = time.perf_counter() - start
+    random_returns = {task: random_policy_returns(task, profile.env_kwargs, specs[0].eval_episodes) for task in tasks}
+
+    command = shlex.join(["python", "benchmarks/learning.py", *(sys.argv[1:] if argv is None else argv)])
+    table = paper_table(results, methods, random_returns)
+    iqm = iqm_table(results, methods)
+    curves = plot_curves(results, methods, out, "curves")
+    span = max(r["finished"] for r in results) - min(r["started"] for r in results)
+    threads = "/".join(sorted({str(r["torch_threads"]) for r in results}))
+    budgets = ", ".join(f"{t.removeprefix('sb3_mib/')} {s.env_steps:,}" for t, s in {s.task: s for s in specs}.items())
+    report = (
+        f"# Learning benchmark, profile `{args.profile}`\n\n"
+        f"Produced by `{command}` on {platform.machine()} ({platform.processor() or 'cpu'}); "
+        f"the grid's {len(results)} runs took {span / 60:.1f} min from the first start to the last end "
+        f"({sum(r['train_seconds'] for r in results) / 60:.1f} min of run time, {threads} torch thread(s) per run). "
+        f"Settings: see the `{args.profile}` profile in benchmarks/learning.py.\n\n"
+        f"Final return (the last evaluation: {specs[0].eval_episodes} episodes, deterministic actions) after "
+        f"{budgets} ENVIRONMENT steps, mean ± standard error across seeds; the random policy's column is "
+        "mean ± s.e. across its episodes.\n\n"
+        f"{table}\n\nIQM of the final returns, with a 95% stratified-bootstrap confidence interval:\n\n{iqm}\n\n"
+        + "".join(f"![learning curves]({path.name})\n" for path in curves)
+    )
+    (out / "table.md").write_text(report)
+    summary = {
+        "profile": args.profile,
+        "command": command,
+        "grid_seconds": span,
+        "this_invocation_seconds": grid_seconds,
+        "run_seconds": {str(RunSpec(**r["spec"]).relative_path): r["train_seconds"] for r in results},
+        "final_returns": {str(RunSpec(**r["spec"]).relative_path): sum(r["returns"][-1]) / len(r["returns"][-1])
+                          for r in results},
+        "random_policy_returns": random_returns,
+    }  # fmt: skip
+    (out / "summary.json").write_text(json.dumps(summary, indent=1))
+    print(report)
+    return summary
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,339 @@
+"""Grids of contenders x tasks x seeds: one training run per cell, evaluated every N environment steps.
+
+The engine behind ``benchmarks/learning.py``; usable on its own to put a new method beside MIB::
+
+    from sb3_mib.grid import RunSpec, run_grid
+    specs = [RunSpec("mib", "sb3_mib/HurdleWalkerWalk-v0", seed, env_steps=20_000, eval_every=4_000) for seed in (0, 1)]
+    results = run_grid(specs, "grid_out")                  # one process; ray_local=2 or ray_address="auto" for Ray
+
+Each run trains one contender of :mod:`sb3_mib.baselines.registry` and evaluates it with SB3's
+:class:`~stable_baselines3.common.callbacks.EvalCallback` (deterministic actions, on an env of its own) before
+training and then every ``eval_every`` ENVIRONMENT steps. A finished run is written as one JSON file; a grid
+that is started again skips the runs already written, so an interrupted grid loses at most the runs in flight.
+On Ray each run is one task, and the result travels back to the driver, which writes every file, so a
+cluster needs no shared file system.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import tempfile
+import time
+from collections.abc import Callable, Iterable, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch as th
+from stable_baselines3.common.callbacks import EvalCallback
+
+from sb3_mib.evaluate import _fmt, env_folder_name, interquartile_mean, stratified_bootstrap_ci
+
+
+@dataclasses.dataclass
+class RunSpec:
+    """One cell of a grid.
+
+    :param method: a name of :data:`sb3_mib.baselines.registry.CONTENDERS` (``"mib"``, ``"vanilla_sac"``, ...)
+    :param task: env id
+    :param seed: training seed (the evaluation env is seeded with ``seed + 10_000``)
+    :param env_steps: training budget in ENVIRONMENT steps (agent steps x action repeat, the paper's unit)
+    :param eval_every: evaluation period in environment steps
+    :param eval_episodes: episodes per evaluation (the paper: 10)
+    :param env_kwargs: options of ``gymnasium.make`` for the training and the evaluation env
+    :param overrides: constructor arguments of the contender (batch size, policy_kwargs, ...)
+    :param device: torch device
+    """
+
+    method: str
+    task: str
+    seed: int
+    env_steps: int
+    eval_every: int
+    eval_episodes: int = 10
+    env_kwargs: dict[str, Any] = dataclasses.field(default_factory=dict)
+    overrides: dict[str, Any] = dataclasses.field(default_factory=dict)
+    device: str = "auto"
+
+    @property
+    def action_repeat(self) -> int:
+        """Environment steps per agent step."""
+        from sb3_mib.plots import default_action_repeat
+
+        return int(self.env_kwargs.get("action_repeat") or default_action_repeat(self.task))
+
+    @property
+    def relative_path(self) -> Path:
+        """Where the run's result lives inside a grid folder."""
+        return Path("per_run") / self.method / env_folder_name(self.task) / f"seed_{self.seed}.json"
+
+    def to_dict(self) -> dict[str, Any]:
+        """The spec as JSON-ready data (what a result file records)."""
+        return dataclasses.asdict(self)
+
+
+class EvalFromStart(EvalCallback):
+    """SB3's EvalCallback (deterministic, quiet) that also evaluates the untrained policy: curves start at step 0."""
+
+    def __init__(self, eval_env: Any, **kwargs: Any):
+        super().__init__(eval_env, deterministic=True, verbose=0, warn=False, **kwargs)
+
+    def _on_training_start(self) -> None:
+        self._on_step()  # n_calls is still 0, so EvalCallback's period test passes
+
+
+def _make_env(spec: RunSpec) -> Any:
+    import gymnasium as gym
+    from stable_baselines3.common.monitor import Monitor
+
+    import sb3_mib  # noqa: F401  (registers the sb3_mib/ ids in a fresh Ray worker)
+
+    return Monitor(gym.make(spec.task, **spec.env_kwargs))
+
+
+def run_one(spec: RunSpec, progress_bar: bool = False) -> dict[str, Any]:
+    """Train and evaluate one run.
+
+    :param spec: the run
+    :param progress_bar: show SB3's progress bar
+    :return: ``spec``, ``env_steps`` (the evaluation points), ``returns`` (``eval_episodes`` returns per point),
+        ``train_seconds`` (wall time of ``learn``, evaluations included), ``agent_steps``, ``started`` and
+        ``finished`` (Unix times) and ``torch_threads``
+    """
+    from stable_baselines3.common.vec_env import DummyVecEnv
+
+    from sb3_mib.baselines.registry import make
+
+    repeat = spec.action_repeat
+    if spec.env_steps < repeat or spec.eval_every < repeat:
+        raise ValueError(f"env_steps and eval_every must be at least the action repeat ({repeat}); got {spec}")
+    eval_env = DummyVecEnv([lambda: _make_env(spec)])
+    eval_env.seed(spec.seed + 10_000)
+    model = make(spec.method, _make_env(spec), seed=spec.seed, device=spec.device, **spec.overrides)
+    # EvalCallback keeps the episode returns only when it also writes them; its file is not needed (the result is).
+    with tempfile.TemporaryDirectory() as scratch:
+        evaluations = EvalFromStart(
+            eval_env, n_eval_episodes=spec.eval_episodes, eval_freq=max(spec.eval_every // repeat, 1), log_path=scratch
+        )
+        started, start = time.time(), time.perf_counter()
+        model.learn(total_timesteps=spec.env_steps // repeat, callback=evaluations, progress_bar=progress_bar)
+        seconds = time.perf_counter() - start
+    model.env.close()  # type: ignore[union-attr]
+    eval_env.close()
+    return {
+        "spec": spec.to_dict(),
+        "env_steps": [int(t) * repeat for t in evaluations.evaluations_timesteps],
+        "returns": [[float(r) for r in episode_returns] for episode_returns in evaluations.evaluations_results],
+        "train_seconds": seconds,
+        "agent_steps": int(model.num_timesteps),
+        "started": started,
+        "finished": started + seconds,
+        "torch_threads": th.get_num_threads(),
+    }
+
+
+def random_policy_returns(task: str, env_kwargs: dict[str, Any], episodes: int = 10, seed: int = 0) -> list[float]:
+    """Returns of uniformly random actions on ``task``: the floor a trained run must clear.
+
+    :param task: env id
+    :param env_kwargs: options of ``gymnasium.make``
+    :param episodes: episodes to run
+    :param seed: seed of the env and of the action sampling
+    """
+    env = _make_env(RunSpec("random", task, seed, 1, 1, env_kwargs=env_kwargs))
+    env.action_space.seed(seed)
+    returns = []
+    for episode in range(episodes):
+        env.reset(seed=seed + episode)
+        total, done = 0.0, False
+        while not done:
+            _, reward, terminated, truncated, _ = env.step(env.action_space.sample())
+            total += float(reward)
+            done = terminated or truncated
+        returns.append(total)
+    env.close()
+    return returns
+
+
+# ---------------------------------------------------------------------------------------------------------------------
+# Running a grid: in this process, or one Ray task per run.
+
+
+def _ray_runner(
+    ray_address: str | None, ray_local: int | None, cpus_per_run: float, gpus_per_run: float
+) -> Callable[[list[RunSpec]], Iterable]:
+    try:
+        import ray
+    except ImportError as error:
+        raise ImportError('Ray is an optional extra: pip install "sb3-mib[ray]" (or pip install ray)') from error
+    if ray_address is not None and ray_local is not None:
+        raise ValueError("give either ray_address (an existing cluster) or ray_local (a local Ray with N CPUs), not both")
+    if not ray.is_initialized():
+        if ray_address is not None:
+            ray.init(address=ray_address)
+        else:
+            ray.init(num_cpus=ray_local, include_dashboard=False, logging_level="warning")
+    remote_run = ray.remote(num_cpus=cpus_per_run, num_gpus=gpus_per_run)(run_one)
+
+    def results(specs: list[RunSpec]) -> Iterable[dict[str, Any]]:
+        pending = [remote_run.remote(spec) for spec in specs]
+        while pending:
+            done, pending = ray.wait(pending, num_returns=1)
+            yield ray.get(done[0])  # a failed run raises here with its traceback
+
+    return results
+
+
+def run_grid(
+    specs: Sequence[RunSpec],
+    folder: str | Path,
+    ray_address: str | None = None,
+    ray_local: int | None = None,
+    cpus_per_run: float = 1.0,
+    gpus_per_run: float = 0.0,
+    overwrite: bool = False,
+    progress_bar: bool = False,
+    log: Callable[[str], None] = print,
+) -> list[dict[str, Any]]:
+    """Run every spec not yet written under ``folder`` and return all results (old and new).
+
+    :param specs: the grid
+    :param folder: the grid's folder; each run goes to ``folder / spec.relative_path``
+    :param ray_address: run on this Ray cluster (``"auto"``: the one this machine belongs to)
+    :param ray_local: start a local Ray with this many CPUs and run there
+    :param cpus_per_run: CPUs Ray reserves for each run
+    :param gpus_per_run: GPUs Ray reserves for each run (fractions share a GPU)
+    :param overwrite: rerun specs whose result exists
+    :param progress_bar: SB3's progress bar (in-process runs only)
+    :param log: where progress lines go
+    :raises ValueError: when a written result was made by a different spec (change ``folder`` or pass ``overwrite``)
+    """
+    folder = Path(folder)
+    names = [str(spec.relative_path) for spec in specs]
+    if len(set(names)) != len(names):
+        raise ValueError("the grid holds the same (method, task, seed) twice")
+    todo = []
+    for spec in specs:
+        path = folder / spec.relative_path
+        if path.is_file() and not overwrite:
+            written = json.loads(path.read_text())["spec"]
+            if written != json.loads(json.dumps(spec.to_dict())):
+                raise ValueError(
+                    f"{path} was made by a different spec ({written}); use another folder, or overwrite=True "
+                    "(--overwrite) to rerun it"
+                )
+            continue
+        todo.append(spec)
+    log(f"{len(specs) - len(todo)} of {len(specs)} runs already done in {folder}; running {len(todo)}")
+    if ray_address is None and ray_local is None:
+        results: Iterable[dict[str, Any]] = (run_one(spec, progress_bar=progress_bar) for spec in todo)
+    else:
+        results = _ray_runner(ray_address, ray_local, cpus_per_run, gpus_per_run)(todo)
+    for result in results:
+        spec = RunSpec(**result["spec"])
+        path = folder / spec.relative_path
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_suffix(".json.tmp")
+        tmp.write_text(json.dumps(result, indent=1))
+        tmp.replace(path)  # a crash mid-write leaves no half file to be taken for a finished run
+        final = float(np.mean(result["returns"][-1]))
+        log(f"done {spec.relative_path.parent}/{path.name}: final return {final:.1f}, {result['train_seconds']:.0f} s")
+    return [json.loads((folder / spec.relative_path).read_text()) for spec in specs]
+
+
+# ---------------------------------------------------------------------------------------------------------------------
+# Summaries: the paper's table (final return, mean +- s.e. across seeds), IQM with a 95% CI, learning curves.
+
+
+def final_scores(results: Sequence[dict[str, Any]]) -> dict[str, dict[str, list[float]]]:
+    """task -> method -> each seed's final score (the mean return of its last evaluation), in seed order."""
+    scores: dict[str, dict[str, list[tuple[int, float]]]] = {}
+    for result in results:
+        spec = result["spec"]
+        scores.setdefault(spec["task"], {}).setdefault(spec["method"], []).append(
+            (spec["seed"], float(np.mean(result["returns"][-1])))
+        )
+    return {task: {m: [s for _, s in sorted(runs)] for m, runs in by_method.items()} for task, by_method in scores.items()}
+
+
+def _label(method: str) -> str:
+    from sb3_mib.baselines.registry import CONTENDERS
+
+    return CONTENDERS[method].label if method in CONTENDERS else method
+
+
+def _mean_se(values: Sequence[float]) -> str:
+    array = np.asarray(values, dtype=np.float64)
+    if len(array) < 2:
+        return _fmt(float(array.mean()))
+    return f"{_fmt(float(array.mean()))} ± {_fmt(float(array.std(ddof=1) / math.sqrt(len(array))))}"
+
+
+def paper_table(
+    results: Sequence[dict[str, Any]], methods: Sequence[str], random_returns: dict[str, list[float]] | None = None
+) -> str:
+    """The paper's table: one row per task, one column per method, final return as mean ± s.e. across seeds.
+
+    :param results: run results
+    :param methods: column order
+    :param random_returns: task -> a random policy's episode returns (an extra column, mean ± s.e. across episodes)
+    """
+    scores = final_scores(results)
+    header = ["task", *(_label(m) for m in methods)] + (["random policy"] if random_returns else [])
+    lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+    for task, by_method in scores.items():
+        cells = [task.removeprefix("sb3_mib/")] + [_mean_se(by_method[m]) if m in by_method else "-" for m in methods]
+        if random_returns:
+            cells.append(_mean_se(random_returns[task]) if task in random_returns else "-")
+        lines.append("| " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def iqm_table(results: Sequence[dict[str, Any]], methods: Sequence[str], reps: int = 2000) -> str:
+    """IQM of the final scores with a 95% stratified-bootstrap CI, per task and over all tasks (rliable's method).
+
+    The all-tasks row pools each method's runs of every task (one column per task, resampled within it); it is
+    left out when the methods' tasks or seed counts differ.
+    """
+    scores = final_scores(results)
+    header = ["task", *(_label(m) for m in methods)]
+    lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+
+    def cell(values: np.ndarray) -> str:
+        low, high = stratified_bootstrap_ci(values, reps=reps)
+        return f"{_fmt(interquartile_mean(values))} [{_fmt(low)}, {_fmt(high)}]"
+
+    for task, by_method in scores.items():
+        row = [task.removeprefix("sb3_mib/")]
+        row += [cell(np.asarray(by_method[m])) if m in by_method else "-" for m in methods]
+        lines.append("| " + " | ".join(row) + " |")
+    if len(scores) > 1:
+        row = ["all tasks"]
+        for method in methods:
+            columns = [by_method.get(method) for by_method in scores.values()]
+            same_shape = all(c is not None for c in columns) and len({len(c) for c in columns if c is not None}) == 1
+            row.append(cell(np.asarray(columns, dtype=np.float64).T) if same_shape else "-")
+        lines.append("| " + " | ".join(row) + " |")
+    return "\n".join(lines)
+
+
+def plot_curves(results: Sequence[dict[str, Any]], methods: Sequence[str], folder: str | Path, prefix: str) -> list[Path]:
+    """One PNG per task: each method's mean evaluation return and 95% bootstrap band across seeds, x in env steps.
+
+    :return: the files written (``folder / f"{prefix}_{task}.png"``)
+    """
+    from sb3_mib.plots import plot
+
+    by_task: dict[str, dict[str, list[tuple[np.ndarray, np.ndarray]]]] = {}
+    for result in results:
+        curve = (np.asarray(result["env_steps"], dtype=np.float64), np.asarray(result["returns"]).mean(axis=1))
+        by_task.setdefault(result["spec"]["task"], {}).setdefault(result["spec"]["method"], []).append(curve)
+    written = []
+    for task, by_method in by_task.items():
+        panels = {"return": {_label(m): by_method[m] for m in methods if m in by_method}}
+        output = Path(folder) / f"{prefix}_{env_folder_name(task).removeprefix('sb3_mib-')}.png"
+        plot(panels, f"{task.removeprefix('sb3_mib/')} (evaluation, {len(results[0]['returns'][0])} episodes)", output)
+        written.append(output)
+    return written
