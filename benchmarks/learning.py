@@ -8,7 +8,8 @@ Writes into ``--out`` (default ``benchmarks/results/learning_<profile>/``): ``pe
 (every evaluation's episode returns, the spec, the wall time), ``table.md`` (the paper's table of final returns,
 mean ± s.e. across seeds, beside a random policy's; then the IQM with a 95% stratified-bootstrap CI), one
 ``curves_<task>.png`` per task (mean and 95% band across seeds, x in ENVIRONMENT steps) and ``summary.json``.
-Runs already in ``per_run/`` are skipped, so an interrupted grid is resumed by running the same command again.
+Runs already in ``per_run/`` are skipped and a run in flight resumes from its checkpoint in ``checkpoints/`` (saved
+after every evaluation), so an interrupted grid is resumed by running the same command again.
 
 Profiles (budgets in ENVIRONMENT steps, agent steps x action repeat, the paper's unit):
 
@@ -40,6 +41,7 @@ from pathlib import Path
 from typing import Any
 
 from sb3_mib.baselines.registry import CONTENDERS
+from sb3_mib.evaluate import env_folder_name, parse_key_values
 from sb3_mib.grid import RunSpec, iqm_table, paper_table, plot_curves, random_policy_returns, run_grid
 
 HURDLE_TASKS = (
@@ -132,10 +134,16 @@ def grid_specs(
     eval_episodes: int | None = None,
     device: str = "auto",
     small: bool = False,
+    env_kwargs: dict[str, Any] | None = None,
+    params: dict[str, Any] | None = None,
 ) -> list[RunSpec]:
     """The grid's runs, method-major so a partial grid already compares methods on the first task and seed.
 
+    The ``None`` arguments keep the profile's values.
+
     :param small: shrink the hidden layers (the cpu-small profile)
+    :param env_kwargs: env options merged over the profile's
+    :param params: constructor arguments merged over the profile's
     """
     specs = []
     for method in methods:
@@ -143,6 +151,7 @@ def grid_specs(
             overrides = {**profile.overrides, **profile.task_overrides.get(task, {})}
             if small:
                 overrides["policy_kwargs"] = small_widths(method)
+            overrides.update(params or {})
             for seed in seeds:
                 specs.append(
                     RunSpec(
@@ -152,12 +161,27 @@ def grid_specs(
                         env_steps=env_steps or profile.env_steps[task],
                         eval_every=eval_every or profile.eval_every,
                         eval_episodes=eval_episodes or profile.eval_episodes,
-                        env_kwargs=dict(profile.env_kwargs),
+                        env_kwargs={**profile.env_kwargs, **(env_kwargs or {})},
                         overrides=overrides,
                         device=device,
                     )
                 )
     return specs
+
+
+def random_reference(folder: Path, spec: RunSpec) -> list[float]:
+    """A random policy's returns on the spec's task and env options, computed once per grid folder.
+
+    :return: ``spec.eval_episodes`` episode returns
+    """
+    path = folder / "random_policy" / f"{env_folder_name(spec.task)}.json"
+    key = {"task": spec.task, "env_kwargs": spec.env_kwargs, "episodes": spec.eval_episodes}
+    if path.is_file() and json.loads(path.read_text())["key"] == json.loads(json.dumps(key)):
+        return json.loads(path.read_text())["returns"]
+    returns = random_policy_returns(spec.task, spec.env_kwargs, spec.eval_episodes)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps({"key": key, "returns": returns}, indent=1))
+    return returns
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -170,6 +194,8 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--env-steps", type=int, help="override the budget, in ENVIRONMENT steps")
     parser.add_argument("--eval-every", type=int, help="override the evaluation period, in environment steps")
     parser.add_argument("--eval-episodes", type=int, help="override the episodes per evaluation (10)")
+    parser.add_argument("--env-kwargs", nargs="+", default=[], help="env options over the profile's (max_episode_steps:100)")
+    parser.add_argument("--params", nargs="+", default=[], help="constructor arguments over the profile's (batch_size:32)")
     parser.add_argument("--out", type=Path, help="grid folder (benchmarks/results/learning_<profile>/)")
     parser.add_argument("--device", default="auto", help="torch device of every run (auto)")
     ray = parser.add_mutually_exclusive_group()
@@ -178,6 +204,9 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--cpus-per-run", type=float, default=1.0, help="CPUs Ray reserves per run (1)")
     parser.add_argument("--gpus-per-run", type=float, default=0.0, help="GPUs Ray reserves per run (0)")
     parser.add_argument("--overwrite", action="store_true", help="rerun runs whose result is already written")
+    parser.add_argument(
+        "--no-checkpoints", action="store_true", help="no per-run checkpoints (made after every evaluation, for resuming)"
+    )
     parser.add_argument("--progress", action="store_true", help="SB3's progress bar for in-process runs")
     return parser
 
@@ -194,14 +223,16 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
     specs = grid_specs(
         profile, methods, tasks, tuple(args.seeds if args.seeds is not None else profile.seeds),
         args.env_steps, args.eval_every, args.eval_episodes, args.device, small=args.profile == "cpu-small",
+        env_kwargs=parse_key_values(args.env_kwargs), params=parse_key_values(args.params, "--params"),
     )  # fmt: skip
     out = args.out or Path(__file__).parent / "results" / f"learning_{args.profile}"
     start = time.perf_counter()
     results = run_grid(
-        specs, out, args.ray_address, args.ray_local, args.cpus_per_run, args.gpus_per_run, args.overwrite, args.progress
-    )
+        specs, out, args.ray_address, args.ray_local, args.cpus_per_run, args.gpus_per_run, args.overwrite, args.progress,
+        checkpoints=not args.no_checkpoints,
+    )  # fmt: skip
     grid_seconds = time.perf_counter() - start
-    random_returns = {task: random_policy_returns(task, profile.env_kwargs, specs[0].eval_episodes) for task in tasks}
+    random_returns = {task: random_reference(out, spec) for task, spec in {s.task: s for s in specs}.items()}
 
     command = shlex.join(["python", "benchmarks/learning.py", *(sys.argv[1:] if argv is None else argv)])
     table = paper_table(results, methods, random_returns)

@@ -509,13 +509,18 @@ def write_outputs(
     return paths
 
 
-def _env_kwargs_arg(values: list[str]) -> dict[str, Any]:
-    """Parse ``key:value`` pairs the way rl-zoo3's ``StoreDict`` does (the value is a Python expression)."""
+def parse_key_values(values: Sequence[str], option: str = "--env-kwargs") -> dict[str, Any]:
+    """Parse ``key:value`` pairs the way rl-zoo3's ``StoreDict`` does (the value is a Python expression).
+
+    :param values: the pairs
+    :param option: the command-line option they came from (for the error)
+    :raises ValueError: for an item without ``:``
+    """
     result: dict[str, Any] = {}
     for item in values:
         key, sep, value = item.partition(":")
         if not sep:
-            raise ValueError(f"--env-kwargs expects key:value, got {item!r}")
+            raise ValueError(f"{option} expects key:value, got {item!r}")
         result[key] = eval(value)
     return result
 
@@ -565,7 +570,7 @@ def _main(args: argparse.Namespace) -> dict[str, Any]:
         raise ValueError(f"--n-episodes must be >= 1, got {args.n_episodes}")
     check_env_id(args.env)
     conditions = make_conditions(args.noise_stds, None if args.no_background else (args.video_dir or "noise"))
-    env_kwargs = _env_kwargs_arg(args.env_kwargs)
+    env_kwargs = parse_key_values(args.env_kwargs)
     algos = algorithms()
     runs: list[ModelRun] = []
     if args.algo and args.folder is None:

@@ -9,7 +9,9 @@ The engine behind ``benchmarks/learning.py``; usable on its own to put a new met
 Each run trains one contender of :mod:`sb3_mib.baselines.registry` and evaluates it with SB3's
 :class:`~stable_baselines3.common.callbacks.EvalCallback` (deterministic actions, on an env of its own) before
 training and then every ``eval_every`` ENVIRONMENT steps. A finished run is written as one JSON file; a grid
-that is started again skips the runs already written, so an interrupted grid loses at most the runs in flight.
+that is started again skips the runs already written, and resumes a run in flight from its checkpoint (the
+model, the replay buffer and the evaluations, saved after every evaluation), so an interruption loses at most
+the steps since the last evaluation.
 On Ray each run is one task, and the result travels back to the driver, which writes every file, so a
 cluster needs no shared file system.
 """
@@ -19,6 +21,8 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
+import os
+import shutil
 import tempfile
 import time
 from collections.abc import Callable, Iterable, Sequence
@@ -27,7 +31,7 @@ from typing import Any
 
 import numpy as np
 import torch as th
-from stable_baselines3.common.callbacks import EvalCallback
+from stable_baselines3.common.callbacks import BaseCallback, EvalCallback
 
 from sb3_mib.evaluate import _fmt, env_folder_name, interquartile_mean, stratified_bootstrap_ci
 
@@ -75,13 +79,65 @@ class RunSpec:
 
 
 class EvalFromStart(EvalCallback):
-    """SB3's EvalCallback (deterministic, quiet) that also evaluates the untrained policy: curves start at step 0."""
+    """SB3's EvalCallback (deterministic, quiet) that also evaluates the untrained policy: curves start at step 0.
 
-    def __init__(self, eval_env: Any, **kwargs: Any):
+    :param eval_env: the evaluation env
+    :param history: ``(timesteps, results)`` of a resumed run's earlier evaluations; the start is not evaluated again
+    :param kwargs: EvalCallback's other arguments
+    """
+
+    def __init__(self, eval_env: Any, history: tuple[list[int], list[list[float]]] | None = None, **kwargs: Any):
         super().__init__(eval_env, deterministic=True, verbose=0, warn=False, **kwargs)
+        self.resumed = history is not None
+        if history is not None:
+            self.evaluations_timesteps, self.evaluations_results = list(history[0]), [list(r) for r in history[1]]
 
     def _on_training_start(self) -> None:
-        self._on_step()  # n_calls is still 0, so EvalCallback's period test passes
+        if not self.resumed:
+            self._on_step()  # n_calls is still 0, so EvalCallback's period test passes
+
+
+class RunCheckpoint(BaseCallback):
+    """After each evaluation (as EvalCallback's ``callback_after_eval``): the model, its replay buffer and the
+    evaluations so far, so that :func:`run_one` resumes an interrupted run from there.
+
+    Files are written under temporary names and then renamed, so an interruption mid-save keeps the previous
+    checkpoint whole. The transition of the step being checkpointed is lost (SB3 stores it after the callbacks).
+    Random-number states are not saved: a resumed run continues from the checkpoint, not bit for bit as the
+    uninterrupted run would have.
+
+    :param folder: the run's checkpoint folder
+    :param seconds_before: training time of the earlier segments of the run
+    """
+
+    MODEL, BUFFER, STATE = "model.zip", "replay_buffer.pkl", "state.json"
+
+    def __init__(self, folder: Path, seconds_before: float = 0.0):
+        super().__init__()
+        self.folder, self.seconds_before, self.segment_start = folder, seconds_before, time.perf_counter()
+
+    def seconds(self) -> float:
+        """Training time of the whole run so far, resumed segments included."""
+        return self.seconds_before + time.perf_counter() - self.segment_start
+
+    def _on_step(self) -> bool:
+        evaluations = self.parent
+        if self.num_timesteps == 0 or evaluations is None:
+            return True  # nothing to resume from before the first gradient step
+        self.folder.mkdir(parents=True, exist_ok=True)
+        self.model.save(self.folder / f"{self.MODEL}.tmp.zip")
+        self.model.save_replay_buffer(self.folder / f"{self.BUFFER}.tmp")  # type: ignore[attr-defined]
+        state = {
+            "timesteps": [int(t) for t in evaluations.evaluations_timesteps],  # type: ignore[attr-defined]
+            "results": [[float(r) for r in rs] for rs in evaluations.evaluations_results],  # type: ignore[attr-defined]
+            "seconds": self.seconds(),
+        }
+        (self.folder / f"{self.STATE}.tmp").write_text(json.dumps(state))
+        # The state is renamed last: it is what marks the checkpoint complete.
+        os.replace(self.folder / f"{self.MODEL}.tmp.zip", self.folder / self.MODEL)
+        os.replace(self.folder / f"{self.BUFFER}.tmp", self.folder / self.BUFFER)
+        os.replace(self.folder / f"{self.STATE}.tmp", self.folder / self.STATE)
+        return True
 
 
 def _make_env(spec: RunSpec) -> Any:
@@ -93,41 +149,72 @@ def _make_env(spec: RunSpec) -> Any:
     return Monitor(gym.make(spec.task, **spec.env_kwargs))
 
 
-def run_one(spec: RunSpec, progress_bar: bool = False) -> dict[str, Any]:
+def run_one(spec: RunSpec, progress_bar: bool = False, checkpoint_dir: str | Path | None = None) -> dict[str, Any]:
     """Train and evaluate one run.
 
     :param spec: the run
     :param progress_bar: show SB3's progress bar
+    :param checkpoint_dir: checkpoint the run there after every evaluation (:class:`RunCheckpoint`) and resume from
+        the checkpoint found there; the folder is removed when the run finishes
     :return: ``spec``, ``env_steps`` (the evaluation points), ``returns`` (``eval_episodes`` returns per point),
-        ``train_seconds`` (wall time of ``learn``, evaluations included), ``agent_steps``, ``started`` and
-        ``finished`` (Unix times) and ``torch_threads``
+        ``train_seconds`` (wall time of ``learn``, evaluations included, summed over resumed segments),
+        ``agent_steps``, ``resumed_from`` (agent steps; 0 for a run trained in one go), ``started`` and
+        ``finished`` (Unix times of this segment) and ``torch_threads``
     """
     from stable_baselines3.common.vec_env import DummyVecEnv
 
-    from sb3_mib.baselines.registry import make
+    from sb3_mib.baselines.registry import contender_kwargs, make
 
     repeat = spec.action_repeat
-    if spec.env_steps < repeat or spec.eval_every < repeat:
-        raise ValueError(f"env_steps and eval_every must be at least the action repeat ({repeat}); got {spec}")
+    if spec.eval_every < repeat or spec.eval_every % repeat or spec.env_steps % spec.eval_every:
+        raise ValueError(
+            f"eval_every ({spec.eval_every}) must be a multiple of the action repeat ({repeat}) and divide env_steps "
+            f"({spec.env_steps}), so that the last evaluation is the end of training"
+        )
+    folder = Path(checkpoint_dir) if checkpoint_dir is not None else None
+    state_file = folder / RunCheckpoint.STATE if folder is not None else None
     eval_env = DummyVecEnv([lambda: _make_env(spec)])
     eval_env.seed(spec.seed + 10_000)
-    model = make(spec.method, _make_env(spec), seed=spec.seed, device=spec.device, **spec.overrides)
+    history, seconds_before = None, 0.0
+    if state_file is not None and state_file.is_file():
+        state = json.loads(state_file.read_text())
+        algorithm, _ = contender_kwargs(spec.method)
+        model = algorithm.load(folder / RunCheckpoint.MODEL, env=_make_env(spec), device=spec.device)  # type: ignore[operator]
+        model.load_replay_buffer(folder / RunCheckpoint.BUFFER)  # type: ignore[attr-defined, operator]
+        history, seconds_before = (state["timesteps"], state["results"]), state["seconds"]
+    else:
+        model = make(spec.method, _make_env(spec), seed=spec.seed, device=spec.device, **spec.overrides)
+    resumed_from = int(model.num_timesteps)
+    checkpoint = RunCheckpoint(folder, seconds_before) if folder is not None else None
     # EvalCallback keeps the episode returns only when it also writes them; its file is not needed (the result is).
     with tempfile.TemporaryDirectory() as scratch:
         evaluations = EvalFromStart(
-            eval_env, n_eval_episodes=spec.eval_episodes, eval_freq=max(spec.eval_every // repeat, 1), log_path=scratch
+            eval_env,
+            history,
+            n_eval_episodes=spec.eval_episodes,
+            eval_freq=spec.eval_every // repeat,
+            log_path=scratch,
+            callback_after_eval=checkpoint,
         )
         started, start = time.time(), time.perf_counter()
-        model.learn(total_timesteps=spec.env_steps // repeat, callback=evaluations, progress_bar=progress_bar)
+        model.learn(
+            total_timesteps=spec.env_steps // repeat - resumed_from,
+            callback=evaluations,
+            progress_bar=progress_bar,
+            reset_num_timesteps=resumed_from == 0,
+        )
         seconds = time.perf_counter() - start
     model.env.close()  # type: ignore[union-attr]
     eval_env.close()
+    if folder is not None:
+        shutil.rmtree(folder, ignore_errors=True)
     return {
         "spec": spec.to_dict(),
         "env_steps": [int(t) * repeat for t in evaluations.evaluations_timesteps],
         "returns": [[float(r) for r in episode_returns] for episode_returns in evaluations.evaluations_results],
-        "train_seconds": seconds,
+        "train_seconds": seconds_before + seconds,
         "agent_steps": int(model.num_timesteps),
+        "resumed_from": resumed_from,
         "started": started,
         "finished": started + seconds,
         "torch_threads": th.get_num_threads(),
@@ -163,7 +250,7 @@ def random_policy_returns(task: str, env_kwargs: dict[str, Any], episodes: int =
 
 def _ray_runner(
     ray_address: str | None, ray_local: int | None, cpus_per_run: float, gpus_per_run: float
-) -> Callable[[list[RunSpec]], Iterable]:
+) -> Callable[..., Iterable[dict[str, Any]]]:
     try:
         import ray
     except ImportError as error:
@@ -177,8 +264,8 @@ def _ray_runner(
             ray.init(num_cpus=ray_local, include_dashboard=False, logging_level="warning")
     remote_run = ray.remote(num_cpus=cpus_per_run, num_gpus=gpus_per_run)(run_one)
 
-    def results(specs: list[RunSpec]) -> Iterable[dict[str, Any]]:
-        pending = [remote_run.remote(spec) for spec in specs]
+    def results(specs: list[RunSpec], checkpoint_dir: Callable[[RunSpec], str | None]) -> Iterable[dict[str, Any]]:
+        pending = [remote_run.remote(spec, False, checkpoint_dir(spec)) for spec in specs]
         while pending:
             done, pending = ray.wait(pending, num_returns=1)
             yield ray.get(done[0])  # a failed run raises here with its traceback
@@ -195,6 +282,7 @@ def run_grid(
     gpus_per_run: float = 0.0,
     overwrite: bool = False,
     progress_bar: bool = False,
+    checkpoints: bool = True,
     log: Callable[[str], None] = print,
 ) -> list[dict[str, Any]]:
     """Run every spec not yet written under ``folder`` and return all results (old and new).
@@ -207,6 +295,8 @@ def run_grid(
     :param gpus_per_run: GPUs Ray reserves for each run (fractions share a GPU)
     :param overwrite: rerun specs whose result exists
     :param progress_bar: SB3's progress bar (in-process runs only)
+    :param checkpoints: checkpoint each run after every evaluation under ``folder / "checkpoints"`` and resume an
+        interrupted run from there (on a cluster, the worker must see that folder: a shared file system)
     :param log: where progress lines go
     :raises ValueError: when a written result was made by a different spec (change ``folder`` or pass ``overwrite``)
     """
@@ -227,10 +317,14 @@ def run_grid(
             continue
         todo.append(spec)
     log(f"{len(specs) - len(todo)} of {len(specs)} runs already done in {folder}; running {len(todo)}")
+
+    def checkpoint_dir(spec: RunSpec) -> str | None:
+        return str((folder / "checkpoints" / spec.relative_path.with_suffix("")).resolve()) if checkpoints else None
+
     if ray_address is None and ray_local is None:
-        results: Iterable[dict[str, Any]] = (run_one(spec, progress_bar=progress_bar) for spec in todo)
+        results: Iterable[dict[str, Any]] = (run_one(spec, progress_bar, checkpoint_dir(spec)) for spec in todo)
     else:
-        results = _ray_runner(ray_address, ray_local, cpus_per_run, gpus_per_run)(todo)
+        results = _ray_runner(ray_address, ray_local, cpus_per_run, gpus_per_run)(todo, checkpoint_dir)
     for result in results:
         spec = RunSpec(**result["spec"])
         path = folder / spec.relative_path

@@ -431,3 +431,18 @@ def test_zoo_registration_and_yaml(algo, algorithm, policy):
     }.get(algo, [])
     for key in documented:
         assert getattr(model, key) == getattr(default, key), key
+
+
+@pytest.mark.parametrize("name", ["mib", "vanilla_sac", "drq_sac", "db_sac", "mummi_sac"])
+def test_optuna_sampler_gives_arguments_that_build_the_algorithm(name):
+    """Each sampler's names are constructor arguments, so a trial builds the contender it tunes; trial ids convert back."""
+    optuna = pytest.importorskip("optuna")
+    from sb3_mib.zoo import SAMPLERS, convert_sampled_params
+
+    contender = CONTENDERS[name]
+    trial = optuna.create_study(sampler=optuna.samplers.RandomSampler(seed=0)).ask()
+    params = SAMPLERS[contender.zoo_algo](trial, n_actions=2, n_envs=1, additional_args={})
+    assert params and convert_sampled_params(trial.params) == params
+    model = make(name, TinyMultimodalEnv(), buffer_size=100, policy_kwargs=tiny_policy_kwargs(name), **params)
+    for key, value in params.items():
+        assert getattr(model, key) == value, key

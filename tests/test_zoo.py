@@ -84,7 +84,8 @@ def test_register_is_idempotent_and_fills_rl_zoo3():
     register()
     register()
     assert ALGOS["mib_sac"] is sb3_mib.SAC
-    assert "mib_sac" in HYPERPARAMS_SAMPLER and "mib_sac" in HYPERPARAMS_CONVERTER
+    for algo in ("mib_sac", "vanilla_sac", "drq_sac", "db_sac", "mummi_sac"):
+        assert algo in HYPERPARAMS_SAMPLER and algo in HYPERPARAMS_CONVERTER
     assert ExperimentManager._sb3_mib_patched
 
 
@@ -169,17 +170,6 @@ def test_continue_training_and_optimize_with_the_launcher(zoo_run: Path, tmp_pat
     assert "Best trial" in search.stdout and "kl_coef" in search.stdout, search.stderr[-3000:]
     # The report needs pandas (optuna's trials_dataframe()), which the `zoo` extra installs.
     assert search.returncode == 0, search.stderr[-3000:]
-
-
-def test_sampler_returns_mib_sac_arguments():
-    import optuna
-
-    from sb3_mib.zoo import convert_mib_sac_params, sample_mib_sac_params
-
-    trial = optuna.create_study().ask()
-    params = sample_mib_sac_params(trial, n_actions=6, n_envs=1, additional_args={})
-    assert set(params) == {"kl_coef", "mib_learning_rate", "learning_rate", "encoder_tau", "tau"}
-    assert convert_mib_sac_params(trial.params) == params
 
 
 def test_evaluate_and_plot_zoo_runs(zoo_run: Path, tmp_path: Path):

@@ -1,0 +1,161 @@
+"""The learning benchmark (benchmarks/learning.py on sb3_mib.grid): a tiny grid in one process and on local Ray."""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+import math
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from sb3_mib.grid import RunCheckpoint, RunSpec, final_scores, iqm_table, paper_table, run_grid, run_one
+
+BENCHMARK = Path(__file__).resolve().parents[1] / "benchmarks" / "learning.py"
+TASK = "sb3_mib/HurdleWalkerWalk-v0"
+# Real hurdle walker, 32x32 images, 10-step episodes; 40 environment steps = 20 agent steps, evaluated at 0, 20, 40.
+TINY_GRID = [
+    "--methods", "mib", "vanilla_sac", "--seeds", "0", "1", "--env-steps", "40", "--eval-every", "20",
+    "--eval-episodes", "2", "--env-kwargs", "image_size:32", "max_episode_steps:10",
+    "--params", "batch_size:8", "learning_starts:10", "buffer_size:100",
+]  # fmt: skip
+
+
+def load_benchmark():
+    spec = importlib.util.spec_from_file_location("learning_benchmark", BENCHMARK)
+    assert spec is not None and spec.loader is not None
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = module  # dataclasses look their module up there
+    spec.loader.exec_module(module)
+    return module
+
+
+@pytest.fixture(scope="module")
+def local_grid(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    out = tmp_path_factory.mktemp("grid")
+    load_benchmark().main(["--profile", "cpu-small", *TINY_GRID, "--out", str(out)])
+    return out
+
+
+def result_files(out: Path) -> list[Path]:
+    return sorted((out / "per_run").rglob("seed_*.json"))
+
+
+def test_local_grid_writes_runs_tables_and_curves(local_grid: Path):
+    files = result_files(local_grid)
+    assert [f.relative_to(local_grid / "per_run").as_posix() for f in files] == [
+        f"{method}/sb3_mib-HurdleWalkerWalk-v0/seed_{seed}.json" for method in ("mib", "vanilla_sac") for seed in (0, 1)
+    ]
+    for path in files:
+        result = json.loads(path.read_text())
+        assert result["env_steps"] == [0, 20, 40]  # environment steps: agent steps x the walker's action repeat 2
+        assert result["agent_steps"] == 20
+        assert np.asarray(result["returns"]).shape == (3, 2)
+        assert result["spec"]["env_kwargs"] == {"image_size": 32, "render_quality": "fast", "max_episode_steps": 10}
+        assert result["spec"]["overrides"]["batch_size"] == 8
+    report = (local_grid / "table.md").read_text()
+    assert "profile `cpu-small`" in report and "| HurdleWalkerWalk-v0 |" in report
+    assert "| task | MIB | Vanilla SAC | random policy |" in report
+    assert (local_grid / "curves_HurdleWalkerWalk-v0.png").stat().st_size > 10_000
+    summary = json.loads((local_grid / "summary.json").read_text())
+    assert len(summary["final_returns"]) == 4 and len(summary["random_policy_returns"][TASK]) == 2
+
+
+def test_rerunning_the_grid_skips_finished_runs_and_refuses_a_changed_spec(local_grid: Path, capsys):
+    before = {path: path.stat().st_mtime_ns for path in result_files(local_grid)}
+    load_benchmark().main(["--profile", "cpu-small", *TINY_GRID, "--out", str(local_grid)])
+    assert "4 of 4 runs already done" in capsys.readouterr().out
+    assert {path: path.stat().st_mtime_ns for path in result_files(local_grid)} == before
+    with pytest.raises(ValueError, match="different spec"):
+        load_benchmark().main(["--profile", "cpu-small", *TINY_GRID, "--eval-episodes", "1", "--out", str(local_grid)])
+
+
+def test_grid_on_local_ray_matches_the_local_runs(local_grid: Path, tmp_path: Path):
+    """The same grid with --ray-local 2: one Ray task per run, and the same seeds give the same returns."""
+    import ray
+
+    try:
+        load_benchmark().main(["--profile", "cpu-small", *TINY_GRID, "--out", str(tmp_path), "--ray-local", "2"])
+        assert ray.is_initialized() and ray.cluster_resources()["CPU"] == 2
+    finally:
+        ray.shutdown()
+    ray_files, local_files = result_files(tmp_path), result_files(local_grid)
+    assert [f.relative_to(tmp_path) for f in ray_files] == [f.relative_to(local_grid) for f in local_files]
+    for ray_file, local_file in zip(ray_files, local_files, strict=True):
+        on_ray, local = json.loads(ray_file.read_text()), json.loads(local_file.read_text())
+        assert on_ray["spec"] == local["spec"] and on_ray["env_steps"] == local["env_steps"]
+        np.testing.assert_allclose(on_ray["returns"], local["returns"], rtol=1e-4)
+
+
+def fake_result(method: str, task: str, seed: int, final_returns: list[float]) -> dict:
+    spec = RunSpec(method, task, seed, env_steps=20, eval_every=10)
+    return {"spec": spec.to_dict(), "env_steps": [0, 10, 20], "returns": [[0.0, 0.0], [1.0, 1.0], final_returns]}
+
+
+def test_final_scores_are_the_last_evaluation_means_in_seed_order():
+    results = [fake_result("mib", TASK, 1, [30.0, 50.0]), fake_result("mib", TASK, 0, [10.0, 20.0])]
+    assert final_scores(results) == {TASK: {"mib": [15.0, 40.0]}}
+
+
+def test_paper_table_is_mean_and_standard_error_across_seeds():
+    results = [fake_result("mib", TASK, seed, [score, score]) for seed, score in enumerate([100.0, 200.0, 300.0])]
+    results.append(fake_result("vanilla_sac", TASK, 0, [7.0, 9.0]))
+    table = paper_table(results, ["mib", "vanilla_sac", "drq_sac"], {TASK: [1.0, 3.0]})
+    se = 100.0 / math.sqrt(3)  # std (ddof=1) of 100, 200, 300 is 100
+    assert table.splitlines()[0] == "| task | MIB | Vanilla SAC | DrQ | random policy |"
+    assert table.splitlines()[2] == f"| HurdleWalkerWalk-v0 | 200 ± {se:.1f} | 8.0 | - | 2.0 ± 1.0 |"
+
+
+def test_iqm_table_pools_tasks_with_a_stratified_bootstrap():
+    other = "sb3_mib/HurdleWalkerRun-v0"
+    results = [fake_result("mib", TASK, s, [v, v]) for s, v in enumerate([0.0, 10.0, 20.0, 1000.0])]
+    results += [fake_result("mib", other, s, [v, v]) for s, v in enumerate([5.0, 15.0, 25.0, 35.0])]
+    lines = iqm_table(results, ["mib"], reps=200).splitlines()
+    # IQM drops the lowest and highest quarter: (10 + 20) / 2 on the first task, whatever the outlier.
+    assert lines[2].startswith("| HurdleWalkerWalk-v0 | 15.0 [")
+    # All 8 runs pooled: the middle four are 10, 15, 20, 25.
+    assert lines[4].startswith("| all tasks | 17.5 [")
+
+
+def test_bad_grid_arguments_get_clear_errors(tmp_path: Path):
+    for env_steps, eval_every in [(2, 1), (30, 20), (30, 3)]:  # the walker's action repeat is 2
+        with pytest.raises(ValueError, match="last evaluation is the end of training"):
+            run_one(RunSpec("mib", TASK, 0, env_steps=env_steps, eval_every=eval_every))
+    spec = RunSpec("mib", TASK, 0, env_steps=20, eval_every=10)
+    with pytest.raises(ValueError, match="twice"):
+        run_grid([spec, spec], tmp_path)
+    with pytest.raises(ValueError, match="not both"):
+        run_grid([spec], tmp_path, ray_address="auto", ray_local=2)
+
+
+def test_an_interrupted_run_resumes_from_its_last_checkpoint(tmp_path: Path, monkeypatch):
+    spec = RunSpec(
+        "mib", TASK, 0, env_steps=40, eval_every=20, eval_episodes=1,
+        env_kwargs={"image_size": 32, "render_quality": "fast", "max_episode_steps": 10},
+        overrides={"batch_size": 8, "learning_starts": 5, "buffer_size": 100},
+    )  # fmt: skip
+    checkpoints = tmp_path / "checkpoint"
+    save = RunCheckpoint._on_step
+
+    def save_then_interrupt(self):
+        save(self)
+        if self.num_timesteps >= 10:
+            raise KeyboardInterrupt  # the machine goes away right after the checkpoint at 20 environment steps
+
+    monkeypatch.setattr(RunCheckpoint, "_on_step", save_then_interrupt)
+    with pytest.raises(KeyboardInterrupt):
+        run_one(spec, checkpoint_dir=checkpoints)
+    saved = json.loads((checkpoints / RunCheckpoint.STATE).read_text())
+    assert saved["timesteps"] == [0, 10] and sorted(p.name for p in checkpoints.iterdir()) == sorted(
+        [RunCheckpoint.MODEL, RunCheckpoint.BUFFER, RunCheckpoint.STATE]
+    )
+    monkeypatch.undo()
+
+    result = run_one(spec, checkpoint_dir=checkpoints)
+    assert result["resumed_from"] == 10 and result["agent_steps"] == 20
+    assert result["env_steps"] == [0, 20, 40]  # one evaluation per point: the start is not evaluated again
+    assert result["returns"][:2] == saved["results"]
+    assert result["train_seconds"] > saved["seconds"]
+    assert not checkpoints.exists()  # a finished run leaves no checkpoint behind
