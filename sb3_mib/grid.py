@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import logging
 import math
 import os
 import shutil
@@ -261,7 +262,7 @@ def _ray_runner(
         if ray_address is not None:
             ray.init(address=ray_address)
         else:
-            ray.init(num_cpus=ray_local, include_dashboard=False, logging_level="warning")
+            ray.init(num_cpus=ray_local, include_dashboard=False, logging_level=logging.WARNING)
     remote_run = ray.remote(num_cpus=cpus_per_run, num_gpus=gpus_per_run)(run_one)
 
     def results(specs: list[RunSpec], checkpoint_dir: Callable[[RunSpec], str | None]) -> Iterable[dict[str, Any]]:
