@@ -446,3 +446,20 @@ def test_optuna_sampler_gives_arguments_that_build_the_algorithm(name):
     model = make(name, TinyMultimodalEnv(), buffer_size=100, policy_kwargs=tiny_policy_kwargs(name), **params)
     for key, value in params.items():
         assert getattr(model, key) == value, key
+
+
+@pytest.mark.parametrize("name", ["mib", "mib_non_kl", "mib_non_loss", "mib_non_img", "mib_non_prop"])
+def test_mib_and_its_ablations_by_name_train_save_and_load(name, tmp_path):
+    model = make_tiny(name)
+    model.learn(300)
+    assert model._n_updates == 200
+    model.save(tmp_path / "model.zip")
+    loaded = CONTENDERS[name].algorithm.load(tmp_path / "model.zip", env=TinyMultimodalEnv())
+    # The switch that makes the ablation survives the round trip.
+    assert (loaded.kl_coef, loaded.mib_loss) == (model.kl_coef, model.mib_loss)
+    assert loaded.policy.encoder.encoders.keys() == model.policy.encoder.encoders.keys()
+    assert {"mib": 2, "mib_non_kl": 2, "mib_non_loss": 2}.get(name, 1) == len(loaded.policy.encoder.encoders)
+    for a, b in zip(model.policy.state_dict().values(), loaded.policy.state_dict().values(), strict=True):
+        assert th.equal(a, b)
+    obs = {key: value.cpu().numpy() for key, value in model.replay_buffer.sample(8).observations.items()}
+    assert np.array_equal(model.predict(obs, deterministic=True)[0], loaded.predict(obs, deterministic=True)[0])
