@@ -322,7 +322,7 @@ def run_grid(
     def checkpoint_dir(spec: RunSpec) -> str | None:
         return str((folder / "checkpoints" / spec.relative_path.with_suffix("")).resolve()) if checkpoints else None
 
-    if ray_address is None and ray_local is None:
+    if (ray_address is None and ray_local is None) or not todo:
         results: Iterable[dict[str, Any]] = (run_one(spec, progress_bar, checkpoint_dir(spec)) for spec in todo)
     else:
         results = _ray_runner(ray_address, ray_local, cpus_per_run, gpus_per_run)(todo, checkpoint_dir)
@@ -414,9 +414,18 @@ def iqm_table(results: Sequence[dict[str, Any]], methods: Sequence[str], reps: i
     return "\n".join(lines)
 
 
-def plot_curves(results: Sequence[dict[str, Any]], methods: Sequence[str], folder: str | Path, prefix: str) -> list[Path]:
+def plot_curves(
+    results: Sequence[dict[str, Any]],
+    methods: Sequence[str],
+    folder: str | Path,
+    prefix: str,
+    label: str = "",
+    random_returns: dict[str, list[float]] | None = None,
+) -> list[Path]:
     """One PNG per task: each method's mean evaluation return and 95% bootstrap band across seeds, x in env steps.
 
+    :param label: added to each title (the profile)
+    :param random_returns: task -> a random policy's returns, drawn as a dashed line at their mean
     :return: the files written (``folder / f"{prefix}_{task}.png"``)
     """
     from sb3_mib.plots import plot
@@ -429,6 +438,9 @@ def plot_curves(results: Sequence[dict[str, Any]], methods: Sequence[str], folde
     for task, by_method in by_task.items():
         panels = {"return": {_label(m): by_method[m] for m in methods if m in by_method}}
         output = Path(folder) / f"{prefix}_{env_folder_name(task).removeprefix('sb3_mib-')}.png"
-        plot(panels, f"{task.removeprefix('sb3_mib/')} (evaluation, {len(results[0]['returns'][0])} episodes)", output)
+        episodes = len(results[0]["returns"][0])
+        title = f"{task.removeprefix('sb3_mib/')} ({f'{label}, ' if label else ''}{episodes} eval episodes)"
+        random = (random_returns or {}).get(task)
+        plot(panels, title, output, references={"random policy": float(np.mean(random))} if random else None)
         written.append(output)
     return written

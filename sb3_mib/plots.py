@@ -162,9 +162,15 @@ def collect(
 
 
 def plot(
-    panels: dict[str, dict[str, list[tuple[np.ndarray, np.ndarray]]]], title: str, output: Path, reps: int = 1000
+    panels: dict[str, dict[str, list[tuple[np.ndarray, np.ndarray]]]],
+    title: str,
+    output: Path,
+    reps: int = 1000,
+    references: dict[str, float] | None = None,
 ) -> dict[str, dict[str, dict[str, Any]]]:
     """Draw one panel per key of ``panels`` (mean line and 95% band per method) and save the PNG.
+
+    :param references: label -> a return drawn as a dashed horizontal line on every panel (a random policy's)
 
     :return: panel -> method -> :func:`mean_and_ci` output.
     """
@@ -182,6 +188,8 @@ def plot(
             seeds = f"{band['n_runs']} seed{'s' if band['n_runs'] > 1 else ''}"
             (line,) = ax.plot(band["x"], band["mean"], label=f"{label} ({seeds})")
             ax.fill_between(band["x"], band["low"], band["high"], color=line.get_color(), alpha=0.25, linewidth=0)
+        for name, value in (references or {}).items():
+            ax.axhline(value, color="gray", linestyle="--", linewidth=1, label=name)
         ax.set_xlabel("environment steps")
         ax.set_ylabel("episode return")
         ax.set_title(title if panel == "return" else f"{title}: {panel}")
