@@ -32,6 +32,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
+import os
 import platform
 import shlex
 import sys
@@ -169,6 +170,14 @@ def grid_specs(
     return specs
 
 
+def machine() -> str:
+    """What the grid ran on, for the report: CPU cores and, when torch sees one, the GPU."""
+    import torch as th
+
+    gpu = f", GPU {th.cuda.get_device_name(0)}" if th.cuda.is_available() else ", no GPU"
+    return f"{os.cpu_count()} CPU cores ({platform.machine()}){gpu}"
+
+
 def random_reference(folder: Path, spec: RunSpec) -> list[float]:
     """A random policy's returns on the spec's task and env options, computed once per grid folder.
 
@@ -243,7 +252,7 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
     budgets = ", ".join(f"{t.removeprefix('sb3_mib/')} {s.env_steps:,}" for t, s in {s.task: s for s in specs}.items())
     report = (
         f"# Learning benchmark, profile `{args.profile}`\n\n"
-        f"Produced by `{command}` on {platform.machine()} ({platform.processor() or 'cpu'}); "
+        f"Produced by `{command}` (this report written on {machine()}); "
         f"the grid's {len(results)} runs took {span / 60:.1f} min from the first start to the last end "
         f"({sum(r['train_seconds'] for r in results) / 60:.1f} min of run time, {threads} torch thread(s) per run). "
         f"Settings: see the `{args.profile}` profile in benchmarks/learning.py.\n\n"
