@@ -159,3 +159,36 @@ def test_an_interrupted_run_resumes_from_its_last_checkpoint(tmp_path: Path, mon
     assert result["returns"][:2] == saved["results"]
     assert result["train_seconds"] > saved["seconds"]
     assert not checkpoints.exists()  # a finished run leaves no checkpoint behind
+
+
+def test_paper_profile_is_the_specs_grid():
+    learning = load_benchmark()
+    specs = learning.grid_specs(learning.PROFILES["paper"], learning.PAPER_METHODS, learning.HURDLE_TASKS, range(5))
+    assert len(specs) == 9 * 4 * 5
+    # SPEC sections 3 and 4: budgets in ENVIRONMENT steps, the batch sizes of Table A.1, 84x84 paper rendering.
+    expected = {
+        "sb3_mib/HurdleWalkerWalk-v0": (500_000, 128),
+        "sb3_mib/HurdleWalkerRun-v0": (1_000_000, 128),
+        "sb3_mib/HurdleCheetahRun-v0": (1_000_000, 512),
+        "sb3_mib/AntEmpty-v0": (500_000, 512),
+    }
+    for spec in specs:
+        assert (spec.env_steps, spec.overrides["batch_size"]) == expected[spec.task]
+        assert spec.env_kwargs == {} and spec.eval_episodes == 10 and spec.env_steps % spec.eval_every == 0
+    assert {spec.method for spec in specs} == {
+        "mib", "mib_non_kl", "mib_non_loss", "mib_non_img", "mib_non_prop", "db_sac", "mummi_sac", "drq_sac", "vanilla_sac",
+    }  # fmt: skip
+
+
+@pytest.mark.parametrize("method", ["mib", "mib_non_img", "vanilla_sac", "drq_sac", "db_sac", "mummi_sac"])
+def test_cpu_small_overrides_build_every_method_with_256_unit_layers(method):
+    from conftest import TinyMultimodalEnv
+    from torch import nn
+
+    from sb3_mib.baselines.registry import make
+
+    learning = load_benchmark()
+    (spec,) = learning.grid_specs(learning.PROFILES["cpu-small"], [method], [TASK], [0], small=True)
+    model = make(method, TinyMultimodalEnv(), **spec.overrides)
+    widths = {m.out_features for m in model.policy.modules() if isinstance(m, nn.Linear)}
+    assert 256 in widths and max(widths) == 256 and model.batch_size == 64
