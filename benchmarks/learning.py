@@ -16,13 +16,14 @@ Profiles (budgets in ENVIRONMENT steps, agent steps x action repeat, the paper's
 ``paper``
     SPEC.md's grid and hyperparameters: the 4 hurdle tasks, MIB, its 4 ablations and the 4 baselines, 5 seeds,
     500K steps (Walker Walk, Ant) or 1M (Walker Run, Cheetah Run), evaluation every 10K steps over 10 episodes,
-    84x84 images rendered as in the paper, batch 128 (walker) or 512 (cheetah, ant). A GPU job: one run is about
-    a day of updates on 2 CPU cores.
+    84x84 images rendered as in the paper, batch 128 (walker) or 512 (cheetah, ant). A GPU job (on Ray, each run
+    reserves one GPU unless ``--gpus-per-run`` says otherwise): on 2 CPU cores one run is 1 to 3 days of updates.
 ``cpu-small``
     Sized to finish MIB and Vanilla SAC on Hurdle Walker Walk with 2 seeds in under 60 minutes on 2 CPU cores:
     16K environment steps (8K agent steps; the paper uses 500K), evaluation every 4K steps over 10 episodes,
-    48x48 images with fast rendering (no shadows, reflections or multisampling), batch 64, 256-unit hidden
-    layers instead of 1024, 500 random steps instead of 1000, a 10K replay buffer (it holds the whole run).
+    48x48 images with fast rendering (no shadows, reflections or multisampling), batch 64, every hidden layer
+    256 units (the 1024-unit actor, critic, fusion and projection MLPs and the 512-unit proprio encoder), 500
+    random steps instead of 1000, a 10K replay buffer (it holds the whole run).
     The models, losses and every other hyperparameter are the paper's. Its numbers show that the methods learn
     and how they compare early in training; they say nothing about the paper's 500K-step numbers.
 """
@@ -36,14 +37,13 @@ import os
 import platform
 import shlex
 import sys
-import time
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
 from sb3_mib.baselines.registry import CONTENDERS
 from sb3_mib.evaluate import env_folder_name, parse_key_values
-from sb3_mib.grid import RunSpec, iqm_table, paper_table, plot_curves, random_policy_returns, run_grid
+from sb3_mib.grid import RunSpec, final_scores, iqm_table, paper_table, plot_curves, random_policy_returns, run_grid
 
 HURDLE_TASKS = (
     "sb3_mib/HurdleWalkerWalk-v0",
@@ -73,6 +73,8 @@ class Profile:
     """Constructor arguments of every method."""
     task_overrides: dict[str, dict[str, Any]]
     """Per-task constructor arguments (the paper's batch sizes)."""
+    gpus_per_run: float = 0.0
+    """GPUs each run reserves on Ray (Ray hides the GPUs from a run that reserves none)."""
 
 
 def small_widths(method: str, hidden: int = 256) -> dict[str, Any]:
@@ -110,6 +112,7 @@ PROFILES: dict[str, Profile] = {
             "sb3_mib/HurdleCheetahRun-v0": {"batch_size": 512},
             "sb3_mib/AntEmpty-v0": {"batch_size": 512},
         },
+        gpus_per_run=1.0,
     ),
     "cpu-small": Profile(
         methods=("mib", "vanilla_sac"),
@@ -147,6 +150,9 @@ def grid_specs(
     :param params: constructor arguments merged over the profile's
     """
     specs = []
+    unknown = [task for task in tasks if task not in profile.env_steps and env_steps is None]
+    if unknown:
+        raise ValueError(f"the profile has no budget for {unknown}; give one with --env-steps (environment steps)")
     for method in methods:
         for task in tasks:
             overrides = {**profile.overrides, **profile.task_overrides.get(task, {})}
@@ -211,10 +217,12 @@ def build_parser() -> argparse.ArgumentParser:
     ray.add_argument("--ray-address", help="run on this Ray cluster, one Ray task per run ('auto': this machine's)")
     ray.add_argument("--ray-local", type=int, metavar="N", help="start a local Ray with N CPUs and run there")
     parser.add_argument("--cpus-per-run", type=float, default=1.0, help="CPUs Ray reserves per run (1)")
-    parser.add_argument("--gpus-per-run", type=float, default=0.0, help="GPUs Ray reserves per run (0)")
+    parser.add_argument("--gpus-per-run", type=float, help="GPUs Ray reserves per run (the profile's: paper 1, cpu-small 0)")
     parser.add_argument("--overwrite", action="store_true", help="rerun runs whose result is already written")
     parser.add_argument(
-        "--no-checkpoints", action="store_true", help="no per-run checkpoints (made after every evaluation, for resuming)"
+        "--no-checkpoints",
+        action="store_true",
+        help="no per-run checkpoints (made after every evaluation, for resuming; off by default with --ray-address)",
     )
     parser.add_argument("--progress", action="store_true", help="SB3's progress bar for in-process runs")
     return parser
@@ -235,18 +243,24 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
         env_kwargs=parse_key_values(args.env_kwargs), params=parse_key_values(args.params, "--params"),
     )  # fmt: skip
     out = args.out or Path(__file__).parent / "results" / f"learning_{args.profile}"
-    start = time.perf_counter()
     results = run_grid(
-        specs, out, args.ray_address, args.ray_local, args.cpus_per_run, args.gpus_per_run, args.overwrite, args.progress,
-        checkpoints=not args.no_checkpoints,
+        specs, out, args.ray_address, args.ray_local, args.cpus_per_run,
+        profile.gpus_per_run if args.gpus_per_run is None else args.gpus_per_run, args.overwrite, args.progress,
+        checkpoints=False if args.no_checkpoints else None,
     )  # fmt: skip
-    grid_seconds = time.perf_counter() - start
     random_returns = {task: random_reference(out, spec) for task, spec in {s.task: s for s in specs}.items()}
 
     command = shlex.join(["python", "benchmarks/learning.py", *(sys.argv[1:] if argv is None else argv)])
     table = paper_table(results, methods, random_returns)
     iqm = iqm_table(results, methods)
     curves = plot_curves(results, methods, out, "curves", args.profile, random_returns)
+    seeds_per_cell = min(len(seeds) for by_method in final_scores(results).values() for seeds in by_method.values())
+    few_seeds = (
+        f" (with {seeds_per_cell} seed{'s' if seeds_per_cell > 1 else ''} per cell the interval is little more than "
+        "the range of the seeds; rliable's intervals need 5 or more)"
+        if seeds_per_cell < 5
+        else ""
+    )
     span = max(r["finished"] for r in results) - min(r["started"] for r in results)
     threads = "/".join(sorted({str(r["torch_threads"]) for r in results}))
     budgets = ", ".join(f"{t.removeprefix('sb3_mib/')} {s.env_steps:,}" for t, s in {s.task: s for s in specs}.items())
@@ -259,15 +273,14 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
         f"Final return (the last evaluation: {specs[0].eval_episodes} episodes, deterministic actions) after "
         f"{budgets} ENVIRONMENT steps, mean ± standard error across seeds; the random policy's column is "
         "mean ± s.e. across its episodes.\n\n"
-        f"{table}\n\nIQM of the final returns, with a 95% stratified-bootstrap confidence interval:\n\n{iqm}\n\n"
-        + "".join(f"![learning curves]({path.name})\n" for path in curves)
+        f"{table}\n\nIQM of the final returns, with a 95% stratified-bootstrap confidence interval{few_seeds}:\n\n"
+        f"{iqm}\n\n" + "".join(f"![learning curves]({path.name})\n" for path in curves)
     )
     (out / "table.md").write_text(report)
     summary = {
         "profile": args.profile,
         "command": command,
         "grid_seconds": span,
-        "this_invocation_seconds": grid_seconds,
         "run_seconds": {str(RunSpec(**r["spec"]).relative_path): r["train_seconds"] for r in results},
         "final_returns": {str(RunSpec(**r["spec"]).relative_path): sum(r["returns"][-1]) / len(r["returns"][-1])
                           for r in results},

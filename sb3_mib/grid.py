@@ -13,7 +13,7 @@ that is started again skips the runs already written, and resumes a run in fligh
 model, the replay buffer and the evaluations, saved after every evaluation), so an interruption loses at most
 the steps since the last evaluation.
 On Ray each run is one task, and the result travels back to the driver, which writes every file, so a
-cluster needs no shared file system.
+cluster needs no shared file system (checkpoints, off by default there, do need one).
 """
 
 from __future__ import annotations
@@ -78,6 +78,30 @@ class RunSpec:
         """The spec as JSON-ready data (what a result file records)."""
         return dataclasses.asdict(self)
 
+    def identity(self) -> dict[str, Any]:
+        """What makes two specs the same run: everything but the device, as JSON reads it back."""
+        return {key: value for key, value in json.loads(json.dumps(self.to_dict())).items() if key != "device"}
+
+    def check(self) -> None:
+        """Raise a ValueError now for what would otherwise fail only after training.
+
+        :raises ValueError: for an evaluation period that does not fit the budget or the action repeat, or for
+            arguments a result file cannot record (JSON)
+        """
+        repeat = self.action_repeat
+        if self.eval_every < repeat or self.eval_every % repeat or self.env_steps % self.eval_every:
+            raise ValueError(
+                f"eval_every ({self.eval_every}) must be a multiple of the action repeat ({repeat}) and divide "
+                f"env_steps ({self.env_steps}), so that the last evaluation is the end of training"
+            )
+        try:
+            json.dumps(self.to_dict())
+        except TypeError as error:
+            raise ValueError(
+                f"{self.method} on {self.task}: the result file records the spec as JSON, and {error}; pass classes "
+                "by name (e.g. activation_fn as a string resolved in the env or policy) or leave them at their defaults"
+            ) from error
+
 
 class EvalFromStart(EvalCallback):
     """SB3's EvalCallback (deterministic, quiet) that also evaluates the untrained policy: curves start at step 0.
@@ -94,6 +118,7 @@ class EvalFromStart(EvalCallback):
             self.evaluations_timesteps, self.evaluations_results = list(history[0]), [list(r) for r in history[1]]
 
     def _on_training_start(self) -> None:
+        super()._on_training_start()
         if not self.resumed:
             self._on_step()  # n_calls is still 0, so EvalCallback's period test passes
 
@@ -102,42 +127,61 @@ class RunCheckpoint(BaseCallback):
     """After each evaluation (as EvalCallback's ``callback_after_eval``): the model, its replay buffer and the
     evaluations so far, so that :func:`run_one` resumes an interrupted run from there.
 
-    Files are written under temporary names and then renamed, so an interruption mid-save keeps the previous
-    checkpoint whole. The transition of the step being checkpointed is lost (SB3 stores it after the callbacks).
-    Random-number states are not saved: a resumed run continues from the checkpoint, not bit for bit as the
-    uninterrupted run would have.
+    A checkpoint is a folder ``<folder>/current`` holding the model, the buffer and ``state.json`` (the spec's
+    identity, the agent steps, the evaluations, the training time). A new one is written whole into ``next/`` and
+    then swapped in, so an interruption at any moment leaves one complete checkpoint (``current/`` or, mid-swap,
+    ``previous/``; :meth:`latest` finds it). The transition of the step being checkpointed is lost (SB3 stores
+    it after the callbacks). Random-number states are not saved: a resumed run continues from the checkpoint, not
+    bit for bit as the uninterrupted run would have.
 
     :param folder: the run's checkpoint folder
+    :param spec: the run
     :param seconds_before: training time of the earlier segments of the run
+    :param started: Unix time the run's first segment started
     """
 
     MODEL, BUFFER, STATE = "model.zip", "replay_buffer.pkl", "state.json"
 
-    def __init__(self, folder: Path, seconds_before: float = 0.0):
+    def __init__(self, folder: Path, spec: RunSpec, seconds_before: float = 0.0, started: float | None = None):
         super().__init__()
-        self.folder, self.seconds_before, self.segment_start = folder, seconds_before, time.perf_counter()
+        self.folder, self.spec, self.seconds_before = folder, spec, seconds_before
+        self.segment_start, self.started = time.perf_counter(), time.time() if started is None else started
 
     def seconds(self) -> float:
         """Training time of the whole run so far, resumed segments included."""
         return self.seconds_before + time.perf_counter() - self.segment_start
 
+    @classmethod
+    def latest(cls, folder: Path) -> tuple[Path, dict[str, Any]] | None:
+        """The complete checkpoint in ``folder`` and its state, or None."""
+        for name in ("current", "previous"):
+            if (folder / name / cls.STATE).is_file():
+                return folder / name, json.loads((folder / name / cls.STATE).read_text())
+        return None
+
     def _on_step(self) -> bool:
         evaluations = self.parent
         if self.num_timesteps == 0 or evaluations is None:
             return True  # nothing to resume from before the first gradient step
-        self.folder.mkdir(parents=True, exist_ok=True)
-        self.model.save(self.folder / f"{self.MODEL}.tmp.zip")
-        self.model.save_replay_buffer(self.folder / f"{self.BUFFER}.tmp")  # type: ignore[attr-defined]
+        staged, current, previous = self.folder / "next", self.folder / "current", self.folder / "previous"
+        shutil.rmtree(staged, ignore_errors=True)
+        staged.mkdir(parents=True)
+        self.model.save(staged / self.MODEL)
+        self.model.save_replay_buffer(staged / self.BUFFER)  # type: ignore[attr-defined]
         state = {
+            "spec": self.spec.identity(),
+            "agent_steps": int(self.num_timesteps),
             "timesteps": [int(t) for t in evaluations.evaluations_timesteps],  # type: ignore[attr-defined]
             "results": [[float(r) for r in rs] for rs in evaluations.evaluations_results],  # type: ignore[attr-defined]
             "seconds": self.seconds(),
+            "started": self.started,
         }
-        (self.folder / f"{self.STATE}.tmp").write_text(json.dumps(state))
-        # The state is renamed last: it is what marks the checkpoint complete.
-        os.replace(self.folder / f"{self.MODEL}.tmp.zip", self.folder / self.MODEL)
-        os.replace(self.folder / f"{self.BUFFER}.tmp", self.folder / self.BUFFER)
-        os.replace(self.folder / f"{self.STATE}.tmp", self.folder / self.STATE)
+        (staged / self.STATE).write_text(json.dumps(state))
+        shutil.rmtree(previous, ignore_errors=True)
+        if current.exists():
+            os.replace(current, previous)
+        os.replace(staged, current)
+        shutil.rmtree(previous, ignore_errors=True)
         return True
 
 
@@ -159,34 +203,36 @@ def run_one(spec: RunSpec, progress_bar: bool = False, checkpoint_dir: str | Pat
         the checkpoint found there; the folder is removed when the run finishes
     :return: ``spec``, ``env_steps`` (the evaluation points), ``returns`` (``eval_episodes`` returns per point),
         ``train_seconds`` (wall time of ``learn``, evaluations included, summed over resumed segments),
-        ``agent_steps``, ``resumed_from`` (agent steps; 0 for a run trained in one go), ``started`` and
-        ``finished`` (Unix times of this segment) and ``torch_threads``
+        ``agent_steps``, ``resumed_from`` (agent steps; 0 for a run trained in one go), ``started`` (Unix time
+        the run first started), ``finished`` (Unix time) and ``torch_threads``
+    :raises ValueError: for a spec that :meth:`RunSpec.check` refuses, or a checkpoint made by another spec
     """
     from stable_baselines3.common.vec_env import DummyVecEnv
 
     from sb3_mib.baselines.registry import contender_kwargs, make
 
+    spec.check()
     repeat = spec.action_repeat
-    if spec.eval_every < repeat or spec.eval_every % repeat or spec.env_steps % spec.eval_every:
-        raise ValueError(
-            f"eval_every ({spec.eval_every}) must be a multiple of the action repeat ({repeat}) and divide env_steps "
-            f"({spec.env_steps}), so that the last evaluation is the end of training"
-        )
     folder = Path(checkpoint_dir) if checkpoint_dir is not None else None
-    state_file = folder / RunCheckpoint.STATE if folder is not None else None
+    found = RunCheckpoint.latest(folder) if folder is not None else None
     eval_env = DummyVecEnv([lambda: _make_env(spec)])
     eval_env.seed(spec.seed + 10_000)
-    history, seconds_before = None, 0.0
-    if state_file is not None and state_file.is_file():
-        state = json.loads(state_file.read_text())
+    history, seconds_before, started_first = None, 0.0, None
+    if found is not None:
+        path, state = found
+        if state["spec"] != spec.identity():
+            raise ValueError(
+                f"the checkpoint in {folder} was made by a different spec ({state['spec']}); delete that folder, "
+                "or rerun the grid with --overwrite (overwrite=True), which removes it"
+            )
         algorithm, _ = contender_kwargs(spec.method)
-        model = algorithm.load(folder / RunCheckpoint.MODEL, env=_make_env(spec), device=spec.device)  # type: ignore[operator]
-        model.load_replay_buffer(folder / RunCheckpoint.BUFFER)  # type: ignore[attr-defined, operator]
-        history, seconds_before = (state["timesteps"], state["results"]), state["seconds"]
+        model = algorithm.load(path / RunCheckpoint.MODEL, env=_make_env(spec), device=spec.device)  # type: ignore[operator]
+        model.load_replay_buffer(path / RunCheckpoint.BUFFER)  # type: ignore[attr-defined, operator]
+        history, seconds_before, started_first = (state["timesteps"], state["results"]), state["seconds"], state["started"]
     else:
         model = make(spec.method, _make_env(spec), seed=spec.seed, device=spec.device, **spec.overrides)
     resumed_from = int(model.num_timesteps)
-    checkpoint = RunCheckpoint(folder, seconds_before) if folder is not None else None
+    checkpoint = RunCheckpoint(folder, spec, seconds_before, started_first) if folder is not None else None
     # EvalCallback keeps the episode returns only when it also writes them; its file is not needed (the result is).
     with tempfile.TemporaryDirectory() as scratch:
         evaluations = EvalFromStart(
@@ -198,6 +244,7 @@ def run_one(spec: RunSpec, progress_bar: bool = False, checkpoint_dir: str | Pat
             callback_after_eval=checkpoint,
         )
         started, start = time.time(), time.perf_counter()
+        started_first = started if started_first is None else started_first
         model.learn(
             total_timesteps=spec.env_steps // repeat - resumed_from,
             callback=evaluations,
@@ -216,7 +263,7 @@ def run_one(spec: RunSpec, progress_bar: bool = False, checkpoint_dir: str | Pat
         "train_seconds": seconds_before + seconds,
         "agent_steps": int(model.num_timesteps),
         "resumed_from": resumed_from,
-        "started": started,
+        "started": started_first,
         "finished": started + seconds,
         "torch_threads": th.get_num_threads(),
     }
@@ -256,13 +303,16 @@ def _ray_runner(
         import ray
     except ImportError as error:
         raise ImportError('Ray is an optional extra: pip install "sb3-mib[ray]" (or pip install ray)') from error
-    if ray_address is not None and ray_local is not None:
-        raise ValueError("give either ray_address (an existing cluster) or ray_local (a local Ray with N CPUs), not both")
     if not ray.is_initialized():
         if ray_address is not None:
             ray.init(address=ray_address)
         else:
             ray.init(num_cpus=ray_local, include_dashboard=False, logging_level=logging.WARNING)
+    if gpus_per_run > 0 and not ray.cluster_resources().get("GPU"):
+        raise ValueError(
+            f"gpus_per_run={gpus_per_run} (--gpus-per-run), but the Ray cluster has no GPU: its runs would never "
+            "start. Pass --gpus-per-run 0 to train on CPUs."
+        )
     remote_run = ray.remote(num_cpus=cpus_per_run, num_gpus=gpus_per_run)(run_one)
 
     def results(specs: list[RunSpec], checkpoint_dir: Callable[[RunSpec], str | None]) -> Iterable[dict[str, Any]]:
@@ -283,7 +333,7 @@ def run_grid(
     gpus_per_run: float = 0.0,
     overwrite: bool = False,
     progress_bar: bool = False,
-    checkpoints: bool = True,
+    checkpoints: bool | None = None,
     log: Callable[[str], None] = print,
 ) -> list[dict[str, Any]]:
     """Run every spec not yet written under ``folder`` and return all results (old and new).
@@ -293,34 +343,46 @@ def run_grid(
     :param ray_address: run on this Ray cluster (``"auto"``: the one this machine belongs to)
     :param ray_local: start a local Ray with this many CPUs and run there
     :param cpus_per_run: CPUs Ray reserves for each run
-    :param gpus_per_run: GPUs Ray reserves for each run (fractions share a GPU)
-    :param overwrite: rerun specs whose result exists
+    :param gpus_per_run: GPUs Ray reserves for each run (fractions share a GPU); Ray hides the GPUs from a run
+        that reserves none, so a GPU grid on Ray needs this
+    :param overwrite: rerun specs whose result exists (their checkpoints are removed first)
     :param progress_bar: SB3's progress bar (in-process runs only)
     :param checkpoints: checkpoint each run after every evaluation under ``folder / "checkpoints"`` and resume an
-        interrupted run from there (on a cluster, the worker must see that folder: a shared file system)
+        interrupted run from there. Default: on, except on a cluster (``ray_address``), where a worker writes to
+        the driver's path and resuming needs a file system that every node shares
     :param log: where progress lines go
-    :raises ValueError: when a written result was made by a different spec (change ``folder`` or pass ``overwrite``)
+    :raises ValueError: when a written result was made by a different spec (change ``folder`` or pass ``overwrite``),
+        for a spec :meth:`RunSpec.check` refuses, or for both ``ray_address`` and ``ray_local``
     """
+    if ray_address is not None and ray_local is not None:
+        raise ValueError("give either ray_address (an existing cluster) or ray_local (a local Ray with N CPUs), not both")
     folder = Path(folder)
     names = [str(spec.relative_path) for spec in specs]
     if len(set(names)) != len(names):
         raise ValueError("the grid holds the same (method, task, seed) twice")
+    for spec in specs:
+        spec.check()  # before any run starts, not after the first one ends
+    if checkpoints is None:
+        checkpoints = ray_address is None
+
+    def checkpoint_dir(spec: RunSpec) -> str | None:
+        return str((folder / "checkpoints" / spec.relative_path.with_suffix("")).resolve()) if checkpoints else None
+
     todo = []
     for spec in specs:
         path = folder / spec.relative_path
         if path.is_file() and not overwrite:
-            written = json.loads(path.read_text())["spec"]
-            if written != json.loads(json.dumps(spec.to_dict())):
+            written = RunSpec(**json.loads(path.read_text())["spec"]).identity()
+            if written != spec.identity():
                 raise ValueError(
                     f"{path} was made by a different spec ({written}); use another folder, or overwrite=True "
                     "(--overwrite) to rerun it"
                 )
             continue
+        if overwrite:
+            shutil.rmtree(folder / "checkpoints" / spec.relative_path.with_suffix(""), ignore_errors=True)
         todo.append(spec)
     log(f"{len(specs) - len(todo)} of {len(specs)} runs already done in {folder}; running {len(todo)}")
-
-    def checkpoint_dir(spec: RunSpec) -> str | None:
-        return str((folder / "checkpoints" / spec.relative_path.with_suffix("")).resolve()) if checkpoints else None
 
     if (ray_address is None and ray_local is None) or not todo:
         results: Iterable[dict[str, Any]] = (run_one(spec, progress_bar, checkpoint_dir(spec)) for spec in todo)
@@ -438,7 +500,7 @@ def plot_curves(
     for task, by_method in by_task.items():
         panels = {"return": {_label(m): by_method[m] for m in methods if m in by_method}}
         output = Path(folder) / f"{prefix}_{env_folder_name(task).removeprefix('sb3_mib-')}.png"
-        episodes = len(results[0]["returns"][0])
+        episodes = next(len(r["returns"][0]) for r in results if r["spec"]["task"] == task)
         title = f"{task.removeprefix('sb3_mib/')} ({f'{label}, ' if label else ''}{episodes} eval episodes)"
         random = (random_returns or {}).get(task)
         plot(panels, title, output, references={"random policy": float(np.mean(random))} if random else None)

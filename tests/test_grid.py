@@ -2,12 +2,15 @@
 
 from __future__ import annotations
 
+import dataclasses
 import importlib.util
 import json
 import math
+import os
 import sys
 from pathlib import Path
 
+import gymnasium as gym
 import numpy as np
 import pytest
 
@@ -19,7 +22,7 @@ TASK = "sb3_mib/HurdleWalkerWalk-v0"
 TINY_GRID = [
     "--methods", "mib", "vanilla_sac", "--seeds", "0", "1", "--env-steps", "40", "--eval-every", "20",
     "--eval-episodes", "2", "--env-kwargs", "image_size:32", "max_episode_steps:10",
-    "--params", "batch_size:8", "learning_starts:10", "buffer_size:100",
+    "--params", "batch_size:8", "learning_starts:10", "buffer_size:100", "--device", "cpu",
 ]  # fmt: skip
 
 
@@ -75,8 +78,12 @@ def test_rerunning_the_grid_skips_finished_runs_and_refuses_a_changed_spec(local
 def test_grid_on_local_ray_matches_the_local_runs(local_grid: Path, tmp_path: Path):
     """The same grid with --ray-local 2: one Ray task per run, and the same seeds give the same returns."""
     import ray
+    import torch as th
 
     try:
+        if not th.cuda.is_available():  # a GPU grid on a cluster without GPUs is refused, not left waiting forever
+            with pytest.raises(ValueError, match="no GPU"):
+                run_grid([RunSpec("mib", TASK, 0, 20, 10)], tmp_path / "gpu", ray_local=2, gpus_per_run=1.0)
         load_benchmark().main(["--profile", "cpu-small", *TINY_GRID, "--out", str(tmp_path), "--ray-local", "2"])
         assert ray.is_initialized() and ray.cluster_resources()["CPU"] == 2
     finally:
@@ -128,6 +135,13 @@ def test_bad_grid_arguments_get_clear_errors(tmp_path: Path):
         run_grid([spec, spec], tmp_path)
     with pytest.raises(ValueError, match="not both"):
         run_grid([spec], tmp_path, ray_address="auto", ray_local=2)
+    unrecordable = dataclasses.replace(spec, seed=1, overrides={"policy_kwargs": {"activation_fn": object}})
+    with pytest.raises(ValueError, match="records the spec as JSON"):
+        run_grid([spec, unrecordable], tmp_path)  # refused before the first run trains
+    assert not (tmp_path / "per_run").exists()
+    learning = load_benchmark()
+    with pytest.raises(ValueError, match="--env-steps"):
+        learning.grid_specs(learning.PROFILES["cpu-small"], ["mib"], ["sb3_mib/WalkerRun-v0"], [0])
 
 
 def test_an_interrupted_run_resumes_from_its_last_checkpoint(tmp_path: Path, monkeypatch):
@@ -138,6 +152,7 @@ def test_an_interrupted_run_resumes_from_its_last_checkpoint(tmp_path: Path, mon
     )  # fmt: skip
     checkpoints = tmp_path / "checkpoint"
     save = RunCheckpoint._on_step
+    assert RunCheckpoint.latest(checkpoints) is None
 
     def save_then_interrupt(self):
         save(self)
@@ -147,11 +162,20 @@ def test_an_interrupted_run_resumes_from_its_last_checkpoint(tmp_path: Path, mon
     monkeypatch.setattr(RunCheckpoint, "_on_step", save_then_interrupt)
     with pytest.raises(KeyboardInterrupt):
         run_one(spec, checkpoint_dir=checkpoints)
-    saved = json.loads((checkpoints / RunCheckpoint.STATE).read_text())
-    assert saved["timesteps"] == [0, 10] and sorted(p.name for p in checkpoints.iterdir()) == sorted(
-        [RunCheckpoint.MODEL, RunCheckpoint.BUFFER, RunCheckpoint.STATE]
-    )
+    found = RunCheckpoint.latest(checkpoints)
+    assert found is not None
+    path, saved = found
+    assert path == checkpoints / "current" and [p.name for p in checkpoints.iterdir()] == ["current"]
+    assert saved["timesteps"] == [0, 10] and saved["agent_steps"] == 10 and saved["spec"] == spec.identity()
+    assert sorted(p.name for p in path.iterdir()) == sorted([RunCheckpoint.MODEL, RunCheckpoint.BUFFER, RunCheckpoint.STATE])
     monkeypatch.undo()
+
+    other = dataclasses.replace(spec, overrides={**spec.overrides, "batch_size": 16})
+    with pytest.raises(ValueError, match=r"checkpoint .* different spec"):
+        run_one(other, checkpoint_dir=checkpoints)
+    # Interrupted mid-swap (the new checkpoint not yet renamed in): the previous one is still found.
+    os.replace(path, checkpoints / "previous")
+    assert RunCheckpoint.latest(checkpoints) == (checkpoints / "previous", saved)
 
     result = run_one(spec, checkpoint_dir=checkpoints)
     assert result["resumed_from"] == 10 and result["agent_steps"] == 20
@@ -174,7 +198,13 @@ def test_paper_profile_is_the_specs_grid():
     }
     for spec in specs:
         assert (spec.env_steps, spec.overrides["batch_size"]) == expected[spec.task]
-        assert spec.env_kwargs == {} and spec.eval_episodes == 10 and spec.env_steps % spec.eval_every == 0
+        assert spec.env_kwargs == {} and spec.eval_episodes == 10
+        spec.check()
+    # No env options: the task's defaults, which are the paper's 84x84 frames and rendering.
+    env = gym.make("sb3_mib/HurdleWalkerWalk-v0")
+    assert env.observation_space["image"].shape == (9, 84, 84) and env.unwrapped.render_quality == "paper"
+    env.close()
+    assert learning.PROFILES["paper"].gpus_per_run == 1.0
     assert {spec.method for spec in specs} == {
         "mib", "mib_non_kl", "mib_non_loss", "mib_non_img", "mib_non_prop", "db_sac", "mummi_sac", "drq_sac", "vanilla_sac",
     }  # fmt: skip
