@@ -15,9 +15,10 @@ Profiles (budgets in ENVIRONMENT steps, agent steps x action repeat, the paper's
 
 ``paper``
     SPEC.md's grid and hyperparameters: the 4 hurdle tasks, MIB, its 4 ablations and the 4 baselines, 5 seeds,
-    500K steps (Walker Walk, Ant) or 1M (Walker Run, Cheetah Run), evaluation every 10K steps over 10 episodes,
-    84x84 images rendered as in the paper, batch 128 (walker) or 512 (cheetah, ant). A GPU job (on Ray, each run
-    reserves one GPU unless ``--gpus-per-run`` says otherwise): on 2 CPU cores one run is 1 to 3 days of updates.
+    500K steps (Walker Walk, Ant) or 1M (Walker Run, Cheetah Run), evaluation every 10K steps (our choice: the
+    paper does not give its period) over 10 episodes, 84x84 images rendered as in the paper, batch 128 (walker)
+    or 512 (cheetah, ant). A GPU job (on Ray, each run reserves one GPU unless ``--gpus-per-run`` says
+    otherwise): on 2 CPU cores one run is 1 to 3 days of updates.
 ``cpu-small``
     Sized to finish MIB and Vanilla SAC on Hurdle Walker Walk with 2 seeds in under 60 minutes on 2 CPU cores:
     16K environment steps (8K agent steps; the paper uses 500K), evaluation every 4K steps over 10 episodes,
