@@ -268,8 +268,9 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
     report = (
         f"# Learning benchmark, profile `{args.profile}`\n\n"
         f"Produced by `{command}` (this report written on {machine()}); "
-        f"the grid's {len(results)} runs took {span / 60:.1f} min from the first start to the last end "
-        f"({sum(r['train_seconds'] for r in results) / 60:.1f} min of run time, {threads} torch thread(s) per run). "
+        f"the grid's {len(results)} runs took {span / 60:.1f} min from the first start to the last end, counting "
+        "any time between the invocations of a grid extended or resumed later; "
+        f"{sum(r['train_seconds'] for r in results) / 60:.1f} min of run time, {threads} torch thread(s) per run. "
         f"Settings: see the `{args.profile}` profile in benchmarks/learning.py.\n\n"
         f"Final return (the last evaluation: {specs[0].eval_episodes} episodes, deterministic actions) after "
         f"{budgets} ENVIRONMENT steps, mean ± standard error across seeds; the random policy's column is "
