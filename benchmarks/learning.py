@@ -256,12 +256,14 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
     iqm = iqm_table(results, methods)
     curves = plot_curves(results, methods, out, "curves", args.profile, random_returns)
     seeds_per_cell = min(len(seeds) for by_method in final_scores(results).values() for seeds in by_method.values())
-    few_seeds = (
-        f" (with {seeds_per_cell} seed{'s' if seeds_per_cell > 1 else ''} per cell the interval is little more than "
-        "the range of the seeds; rliable's intervals need 5 or more)"
-        if seeds_per_cell < 5
-        else ""
-    )
+    few_seeds = ""
+    if seeds_per_cell == 1:
+        few_seeds = " (one seed per cell: the interval is that seed's score)"
+    elif seeds_per_cell < 5:
+        few_seeds = (
+            f" (with {seeds_per_cell} seeds per cell the interval is little more than the range of the seeds; "
+            "rliable's intervals need 5 or more)"
+        )
     span = max(r["finished"] for r in results) - min(r["started"] for r in results)
     threads = "/".join(sorted({str(r["torch_threads"]) for r in results}))
     budgets = ", ".join(f"{t.removeprefix('sb3_mib/')} {s.env_steps:,}" for t, s in {s.task: s for s in specs}.items())
@@ -272,7 +274,8 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
         "any time between the invocations of a grid extended or resumed later; "
         f"{sum(r['train_seconds'] for r in results) / 60:.1f} min of run time, {threads} torch thread(s) per run. "
         f"Settings: see the `{args.profile}` profile in benchmarks/learning.py.\n\n"
-        f"Final return (the last evaluation: {specs[0].eval_episodes} episodes, deterministic actions) after "
+        f"Final return (the last evaluation: {specs[0].eval_episodes} episode{'s' if specs[0].eval_episodes > 1 else ''}, "
+        "deterministic actions) after "
         f"{budgets} ENVIRONMENT steps, mean ± standard error across seeds; the random policy's column is "
         "mean ± s.e. across its episodes.\n\n"
         f"{table}\n\nIQM of the final returns, with a 95% stratified-bootstrap confidence interval{few_seeds}:\n\n"
