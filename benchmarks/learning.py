@@ -166,9 +166,9 @@ def grid_specs(
                         method,
                         task,
                         seed,
-                        env_steps=env_steps or profile.env_steps[task],
-                        eval_every=eval_every or profile.eval_every,
-                        eval_episodes=eval_episodes or profile.eval_episodes,
+                        env_steps=profile.env_steps[task] if env_steps is None else env_steps,
+                        eval_every=profile.eval_every if eval_every is None else eval_every,
+                        eval_episodes=profile.eval_episodes if eval_episodes is None else eval_episodes,
                         env_kwargs={**profile.env_kwargs, **(env_kwargs or {})},
                         overrides=overrides,
                         device=device,
@@ -218,12 +218,16 @@ def build_parser() -> argparse.ArgumentParser:
     ray.add_argument("--ray-address", help="run on this Ray cluster, one Ray task per run ('auto': this machine's)")
     ray.add_argument("--ray-local", type=int, metavar="N", help="start a local Ray with N CPUs and run there")
     parser.add_argument("--cpus-per-run", type=float, default=1.0, help="CPUs Ray reserves per run (1)")
-    parser.add_argument("--gpus-per-run", type=float, help="GPUs Ray reserves per run (the profile's: paper 1, cpu-small 0)")
+    parser.add_argument(
+        "--gpus-per-run",
+        type=float,
+        help="GPUs Ray reserves per run (the profile's: paper 1, cpu-small 0; 0 with --device cpu)",
+    )
     parser.add_argument("--overwrite", action="store_true", help="rerun runs whose result is already written")
     parser.add_argument(
-        "--no-checkpoints",
-        action="store_true",
-        help="no per-run checkpoints (made after every evaluation, for resuming; off by default with --ray-address)",
+        "--checkpoints",
+        action=argparse.BooleanOptionalAction,
+        help="per-run checkpoints after every evaluation, for resuming (default: on, off with --ray-address)",
     )
     parser.add_argument("--progress", action="store_true", help="SB3's progress bar for in-process runs")
     return parser
@@ -243,11 +247,14 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
         args.env_steps, args.eval_every, args.eval_episodes, args.device, small=args.profile == "cpu-small",
         env_kwargs=parse_key_values(args.env_kwargs), params=parse_key_values(args.params, "--params"),
     )  # fmt: skip
+    gpus_per_run = args.gpus_per_run
+    if gpus_per_run is None:
+        gpus_per_run = 0.0 if args.device == "cpu" else profile.gpus_per_run
     out = args.out or Path(__file__).parent / "results" / f"learning_{args.profile}"
     results = run_grid(
         specs, out, args.ray_address, args.ray_local, args.cpus_per_run,
-        profile.gpus_per_run if args.gpus_per_run is None else args.gpus_per_run, args.overwrite, args.progress,
-        checkpoints=False if args.no_checkpoints else None,
+        gpus_per_run, args.overwrite, args.progress,
+        checkpoints=args.checkpoints,
     )  # fmt: skip
     random_returns = {task: random_reference(out, spec) for task, spec in {s.task: s for s in specs}.items()}
 

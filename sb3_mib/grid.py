@@ -88,6 +88,8 @@ class RunSpec:
         :raises ValueError: for an evaluation period that does not fit the budget or the action repeat, or for
             arguments a result file cannot record (JSON)
         """
+        if self.env_steps <= 0 or self.eval_episodes <= 0:
+            raise ValueError(f"env_steps ({self.env_steps}) and eval_episodes ({self.eval_episodes}) must be positive")
         repeat = self.action_repeat
         if self.eval_every < repeat or self.eval_every % repeat or self.env_steps % self.eval_every:
             raise ValueError(
@@ -129,8 +131,8 @@ class RunCheckpoint(BaseCallback):
 
     A checkpoint is a folder ``<folder>/current`` holding the model, the buffer and ``state.json`` (the spec's
     identity, the agent steps, the evaluations, the training time). A new one is written whole into ``next/`` and
-    then swapped in, so an interruption at any moment leaves one complete checkpoint (``current/`` or, mid-swap,
-    ``previous/``; :meth:`latest` finds it). The transition of the step being checkpointed is lost (SB3 stores
+    then swapped in, so an interruption at any moment leaves a complete checkpoint (``current/``, or mid-swap
+    ``next/`` or ``previous/``), which :meth:`latest` finds. The transition of the step being checkpointed is lost (SB3 stores
     it after the callbacks). Random-number states are not saved: a resumed run continues from the checkpoint, not
     bit for bit as the uninterrupted run would have.
 
@@ -152,18 +154,46 @@ class RunCheckpoint(BaseCallback):
         return self.seconds_before + time.perf_counter() - self.segment_start
 
     @classmethod
+    def _complete(cls, path: Path) -> bool:
+        return all((path / name).is_file() for name in (cls.MODEL, cls.BUFFER, cls.STATE))
+
+    @classmethod
     def latest(cls, folder: Path) -> tuple[Path, dict[str, Any]] | None:
-        """The complete checkpoint in ``folder`` and its state, or None."""
-        for name in ("current", "previous"):
-            if (folder / name / cls.STATE).is_file():
-                return folder / name, json.loads((folder / name / cls.STATE).read_text())
-        return None
+        """The newest complete checkpoint in ``folder`` (``current/``, or ``next/`` or ``previous/`` after a crash
+        mid-swap) and its state, or None."""
+        found = [folder / name for name in ("current", "next", "previous") if cls._complete(folder / name)]
+        states = [(json.loads((path / cls.STATE).read_text()), path) for path in found]
+        if not states:
+            return None
+        state, path = max(states, key=lambda item: item[0]["agent_steps"])
+        return path, state
+
+    @classmethod
+    def settle(cls, folder: Path, path: Path) -> Path:
+        """Make the checkpoint at ``path`` (from :meth:`latest`) the folder's ``current/`` one, finishing a swap
+        that a crash interrupted; returns its path."""
+        if path.name == "next":
+            cls._swap_in(folder)
+        elif path.name == "previous":
+            shutil.rmtree(folder / "current", ignore_errors=True)
+            os.replace(path, folder / "current")
+        return folder / "current"
+
+    @classmethod
+    def _swap_in(cls, folder: Path) -> None:
+        # At every moment one complete checkpoint exists: next/ is whole before current/ moves aside.
+        staged, current, previous = folder / "next", folder / "current", folder / "previous"
+        if cls._complete(current):
+            shutil.rmtree(previous, ignore_errors=True)
+            os.replace(current, previous)
+        os.replace(staged, current)
+        shutil.rmtree(previous, ignore_errors=True)
 
     def _on_step(self) -> bool:
         evaluations = self.parent
         if self.num_timesteps == 0 or evaluations is None:
             return True  # nothing to resume from before the first gradient step
-        staged, current, previous = self.folder / "next", self.folder / "current", self.folder / "previous"
+        staged = self.folder / "next"
         shutil.rmtree(staged, ignore_errors=True)
         staged.mkdir(parents=True)
         self.model.save(staged / self.MODEL)
@@ -176,12 +206,8 @@ class RunCheckpoint(BaseCallback):
             "seconds": self.seconds(),
             "started": self.started,
         }
-        (staged / self.STATE).write_text(json.dumps(state))
-        shutil.rmtree(previous, ignore_errors=True)
-        if current.exists():
-            os.replace(current, previous)
-        os.replace(staged, current)
-        shutil.rmtree(previous, ignore_errors=True)
+        (staged / self.STATE).write_text(json.dumps(state))  # last: it is what makes next/ complete
+        self._swap_in(self.folder)
         return True
 
 
@@ -194,13 +220,17 @@ def _make_env(spec: RunSpec) -> Any:
     return Monitor(gym.make(spec.task, **spec.env_kwargs))
 
 
-def run_one(spec: RunSpec, progress_bar: bool = False, checkpoint_dir: str | Path | None = None) -> dict[str, Any]:
+def run_one(
+    spec: RunSpec, progress_bar: bool = False, checkpoint_dir: str | Path | None = None, keep_checkpoint: bool = False
+) -> dict[str, Any]:
     """Train and evaluate one run.
 
     :param spec: the run
     :param progress_bar: show SB3's progress bar
     :param checkpoint_dir: checkpoint the run there after every evaluation (:class:`RunCheckpoint`) and resume from
-        the checkpoint found there; the folder is removed when the run finishes
+        the checkpoint found there
+    :param keep_checkpoint: leave the checkpoint when the run finishes (:func:`run_grid` removes it only once the
+        result is written); by default it is removed
     :return: ``spec``, ``env_steps`` (the evaluation points), ``returns`` (``eval_episodes`` returns per point),
         ``train_seconds`` (wall time of ``learn``, evaluations included, summed over resumed segments),
         ``agent_steps``, ``resumed_from`` (agent steps; 0 for a run trained in one go), ``started`` (Unix time
@@ -223,8 +253,9 @@ def run_one(spec: RunSpec, progress_bar: bool = False, checkpoint_dir: str | Pat
         if state["spec"] != spec.identity():
             raise ValueError(
                 f"the checkpoint in {folder} was made by a different spec ({state['spec']}); delete that folder, "
-                "or rerun the grid with --overwrite (overwrite=True), which removes it"
+                "or run the grid with --overwrite (overwrite=True), which removes checkpoints of other specs"
             )
+        path = RunCheckpoint.settle(folder, path)  # type: ignore[arg-type]
         algorithm, _ = contender_kwargs(spec.method)
         model = algorithm.load(path / RunCheckpoint.MODEL, env=_make_env(spec), device=spec.device)  # type: ignore[operator]
         model.load_replay_buffer(path / RunCheckpoint.BUFFER)  # type: ignore[attr-defined, operator]
@@ -254,7 +285,7 @@ def run_one(spec: RunSpec, progress_bar: bool = False, checkpoint_dir: str | Pat
         seconds = time.perf_counter() - start
     model.env.close()  # type: ignore[union-attr]
     eval_env.close()
-    if folder is not None:
+    if folder is not None and not keep_checkpoint:
         shutil.rmtree(folder, ignore_errors=True)
     return {
         "spec": spec.to_dict(),
@@ -316,7 +347,7 @@ def _ray_runner(
     remote_run = ray.remote(num_cpus=cpus_per_run, num_gpus=gpus_per_run)(run_one)
 
     def results(specs: list[RunSpec], checkpoint_dir: Callable[[RunSpec], str | None]) -> Iterable[dict[str, Any]]:
-        pending = [remote_run.remote(spec, False, checkpoint_dir(spec)) for spec in specs]
+        pending = [remote_run.remote(spec, False, checkpoint_dir(spec), True) for spec in specs]
         while pending:
             done, pending = ray.wait(pending, num_returns=1)
             yield ray.get(done[0])  # a failed run raises here with its traceback
@@ -345,7 +376,8 @@ def run_grid(
     :param cpus_per_run: CPUs Ray reserves for each run
     :param gpus_per_run: GPUs Ray reserves for each run (fractions share a GPU); Ray hides the GPUs from a run
         that reserves none, so a GPU grid on Ray needs this
-    :param overwrite: rerun specs whose result exists (their checkpoints are removed first)
+    :param overwrite: rerun specs whose result exists (the result and its checkpoint are removed first), and drop
+        checkpoints made by other specs
     :param progress_bar: SB3's progress bar (in-process runs only)
     :param checkpoints: checkpoint each run after every evaluation under ``folder / "checkpoints"`` and resume an
         interrupted run from there. Default: on, except on a cluster (``ray_address``), where a worker writes to
@@ -365,27 +397,40 @@ def run_grid(
     if checkpoints is None:
         checkpoints = ray_address is None
 
+    def checkpoint_path(spec: RunSpec) -> Path:
+        return (folder / "checkpoints" / spec.relative_path.with_suffix("")).resolve()
+
     def checkpoint_dir(spec: RunSpec) -> str | None:
-        return str((folder / "checkpoints" / spec.relative_path.with_suffix("")).resolve()) if checkpoints else None
+        return str(checkpoint_path(spec)) if checkpoints else None
 
     todo = []
-    for spec in specs:
+    for spec in specs:  # every conflict is settled here, before any run starts
         path = folder / spec.relative_path
-        if path.is_file() and not overwrite:
+        if path.is_file():
             written = RunSpec(**json.loads(path.read_text())["spec"]).identity()
-            if written != spec.identity():
+            if not overwrite:
+                if written != spec.identity():
+                    raise ValueError(
+                        f"{path} was made by a different spec ({written}); use another folder, or overwrite=True "
+                        "(--overwrite) to rerun it"
+                    )
+                continue
+            # Rerun: the old result and checkpoint go now, so an interrupted rerun resumes from its own checkpoint.
+            path.unlink()
+            shutil.rmtree(checkpoint_path(spec), ignore_errors=True)
+        found = RunCheckpoint.latest(checkpoint_path(spec)) if checkpoints else None
+        if found is not None and found[1]["spec"] != spec.identity():
+            if not overwrite:
                 raise ValueError(
-                    f"{path} was made by a different spec ({written}); use another folder, or overwrite=True "
-                    "(--overwrite) to rerun it"
+                    f"the checkpoint in {checkpoint_path(spec)} was made by a different spec ({found[1]['spec']}); "
+                    "delete that folder, or pass overwrite=True (--overwrite), which removes checkpoints of other specs"
                 )
-            continue
-        if overwrite:
-            shutil.rmtree(folder / "checkpoints" / spec.relative_path.with_suffix(""), ignore_errors=True)
+            shutil.rmtree(checkpoint_path(spec), ignore_errors=True)
         todo.append(spec)
     log(f"{len(specs) - len(todo)} of {len(specs)} runs already done in {folder}; running {len(todo)}")
 
     if (ray_address is None and ray_local is None) or not todo:
-        results: Iterable[dict[str, Any]] = (run_one(spec, progress_bar, checkpoint_dir(spec)) for spec in todo)
+        results: Iterable[dict[str, Any]] = (run_one(spec, progress_bar, checkpoint_dir(spec), True) for spec in todo)
     else:
         results = _ray_runner(ray_address, ray_local, cpus_per_run, gpus_per_run)(todo, checkpoint_dir)
     for result in results:
@@ -395,6 +440,8 @@ def run_grid(
         tmp = path.with_suffix(".json.tmp")
         tmp.write_text(json.dumps(result, indent=1))
         tmp.replace(path)  # a crash mid-write leaves no half file to be taken for a finished run
+        if checkpoints:
+            shutil.rmtree(checkpoint_path(spec), ignore_errors=True)  # only now: the result is safe on disk
         final = float(np.mean(result["returns"][-1]))
         log(f"done {spec.relative_path.parent}/{path.name}: final return {final:.1f}, {result['train_seconds']:.0f} s")
     return [json.loads((folder / spec.relative_path).read_text()) for spec in specs]

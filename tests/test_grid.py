@@ -68,7 +68,8 @@ def test_local_grid_writes_runs_tables_and_curves(local_grid: Path):
 
 def test_rerunning_the_grid_skips_finished_runs_and_refuses_a_changed_spec(local_grid: Path, capsys):
     before = {path: path.stat().st_mtime_ns for path in result_files(local_grid)}
-    load_benchmark().main(["--profile", "cpu-small", *TINY_GRID, "--out", str(local_grid)])
+    # The device is not part of a run's identity: the same grid on another device is still done.
+    load_benchmark().main(["--profile", "cpu-small", *TINY_GRID, "--device", "cuda:0", "--out", str(local_grid)])
     assert "4 of 4 runs already done" in capsys.readouterr().out
     assert {path: path.stat().st_mtime_ns for path in result_files(local_grid)} == before
     with pytest.raises(ValueError, match="different spec"):
@@ -144,37 +145,47 @@ def test_bad_grid_arguments_get_clear_errors(tmp_path: Path):
         learning.grid_specs(learning.PROFILES["cpu-small"], ["mib"], ["sb3_mib/WalkerRun-v0"], [0])
 
 
-def test_an_interrupted_run_resumes_from_its_last_checkpoint(tmp_path: Path, monkeypatch):
-    spec = RunSpec(
-        "mib", TASK, 0, env_steps=40, eval_every=20, eval_episodes=1,
-        env_kwargs={"image_size": 32, "render_quality": "fast", "max_episode_steps": 10},
-        overrides={"batch_size": 8, "learning_starts": 5, "buffer_size": 100},
-    )  # fmt: skip
-    checkpoints = tmp_path / "checkpoint"
+TINY_SPEC = RunSpec(
+    "mib", TASK, 0, env_steps=40, eval_every=20, eval_episodes=1,
+    env_kwargs={"image_size": 32, "render_quality": "fast", "max_episode_steps": 10},
+    overrides={"batch_size": 8, "learning_starts": 5, "buffer_size": 100}, device="cpu",
+)  # fmt: skip
+
+
+def interrupt_after_first_checkpoint(spec: RunSpec, checkpoints: Path, monkeypatch) -> None:
+    """Run ``spec`` until the machine goes away, right after the checkpoint at 20 environment steps."""
     save = RunCheckpoint._on_step
-    assert RunCheckpoint.latest(checkpoints) is None
 
     def save_then_interrupt(self):
         save(self)
         if self.num_timesteps >= 10:
-            raise KeyboardInterrupt  # the machine goes away right after the checkpoint at 20 environment steps
+            raise KeyboardInterrupt
 
-    monkeypatch.setattr(RunCheckpoint, "_on_step", save_then_interrupt)
-    with pytest.raises(KeyboardInterrupt):
-        run_one(spec, checkpoint_dir=checkpoints)
+    with monkeypatch.context() as patch:
+        patch.setattr(RunCheckpoint, "_on_step", save_then_interrupt)
+        with pytest.raises(KeyboardInterrupt):
+            run_one(spec, checkpoint_dir=checkpoints)
+
+
+def test_an_interrupted_run_resumes_from_its_last_checkpoint(tmp_path: Path, monkeypatch):
+    spec = TINY_SPEC
+    checkpoints = tmp_path / "checkpoint"
+    assert RunCheckpoint.latest(checkpoints) is None
+    interrupt_after_first_checkpoint(spec, checkpoints, monkeypatch)
     found = RunCheckpoint.latest(checkpoints)
     assert found is not None
     path, saved = found
     assert path == checkpoints / "current" and [p.name for p in checkpoints.iterdir()] == ["current"]
     assert saved["timesteps"] == [0, 10] and saved["agent_steps"] == 10 and saved["spec"] == spec.identity()
     assert sorted(p.name for p in path.iterdir()) == sorted([RunCheckpoint.MODEL, RunCheckpoint.BUFFER, RunCheckpoint.STATE])
-    monkeypatch.undo()
 
     other = dataclasses.replace(spec, overrides={**spec.overrides, "batch_size": 16})
     with pytest.raises(ValueError, match=r"checkpoint .* different spec"):
         run_one(other, checkpoint_dir=checkpoints)
-    # Interrupted mid-swap (the new checkpoint not yet renamed in): the previous one is still found.
+    # Interrupted mid-swap (current/ moved aside, next/ half written): the previous one is found, not the half one.
     os.replace(path, checkpoints / "previous")
+    (checkpoints / "next").mkdir()
+    (checkpoints / "next" / RunCheckpoint.STATE).write_text(json.dumps({**saved, "agent_steps": 99}))
     assert RunCheckpoint.latest(checkpoints) == (checkpoints / "previous", saved)
 
     result = run_one(spec, checkpoint_dir=checkpoints)
@@ -222,3 +233,36 @@ def test_cpu_small_overrides_build_every_method_with_256_unit_layers(method):
     model = make(method, TinyMultimodalEnv(), **spec.overrides)
     widths = {m.out_features for m in model.policy.modules() if isinstance(m, nn.Linear)}
     assert 256 in widths and max(widths) == 256 and model.batch_size == 64
+
+
+def test_grid_settles_stale_checkpoints_before_any_run_and_overwrite_drops_them(tmp_path: Path, monkeypatch):
+    stale = tmp_path / "checkpoints" / TINY_SPEC.relative_path.with_suffix("")
+    interrupt_after_first_checkpoint(TINY_SPEC, stale, monkeypatch)
+    changed = dataclasses.replace(TINY_SPEC, overrides={**TINY_SPEC.overrides, "batch_size": 16})
+    untouched = dataclasses.replace(TINY_SPEC, seed=1)
+    with pytest.raises(ValueError, match=r"checkpoint .* different spec"):
+        run_grid([untouched, changed], tmp_path)
+    assert not (tmp_path / "per_run").exists()  # refused before the first run trained
+
+    (result,) = run_grid([changed], tmp_path, overwrite=True)
+    assert result["resumed_from"] == 0 and result["spec"]["overrides"]["batch_size"] == 16
+    assert not stale.exists()  # removed once the result was written
+    # A rerun of a finished run with overwrite trains it again from scratch.
+    (again,) = run_grid([changed], tmp_path, overwrite=True)
+    assert again["started"] > result["finished"]
+
+
+def test_a_swap_interrupted_after_next_was_written_is_finished_on_resume(tmp_path: Path):
+    def checkpoint(name: str, agent_steps: int) -> None:
+        (tmp_path / name).mkdir()
+        for file in (RunCheckpoint.MODEL, RunCheckpoint.BUFFER):
+            (tmp_path / name / file).write_text(name)
+        (tmp_path / name / RunCheckpoint.STATE).write_text(json.dumps({"agent_steps": agent_steps}))
+
+    checkpoint("current", 10)
+    checkpoint("next", 20)  # complete: its state is written last
+    path, state = RunCheckpoint.latest(tmp_path)
+    assert (path.name, state["agent_steps"]) == ("next", 20)
+    assert RunCheckpoint.settle(tmp_path, path) == tmp_path / "current"
+    assert [p.name for p in tmp_path.iterdir()] == ["current"]
+    assert (tmp_path / "current" / RunCheckpoint.MODEL).read_text() == "next"
