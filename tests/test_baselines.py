@@ -463,3 +463,15 @@ def test_mib_and_its_ablations_by_name_train_save_and_load(name, tmp_path):
         assert th.equal(a, b)
     obs = {key: value.cpu().numpy() for key, value in model.replay_buffer.sample(8).observations.items()}
     assert np.array_equal(model.predict(obs, deterministic=True)[0], loaded.predict(obs, deterministic=True)[0])
+
+
+@pytest.mark.parametrize(
+    "name, keys", [("mib", {"image", "proprio"}), ("mib_non_img", {"proprio"}), ("mib_non_prop", {"image"})]
+)
+def test_mib_updates_scale_only_the_keys_the_encoder_reads(name, keys, monkeypatch):
+    model = filled(make_tiny(name))
+    seen: list[set[str]] = []
+    preprocess = type(model)._preprocess
+    monkeypatch.setattr(type(model), "_preprocess", lambda self, obs: seen.append(set(obs)) or preprocess(self, obs))
+    model.train(gradient_steps=1, batch_size=BATCH)
+    assert seen and all(batch_keys == keys for batch_keys in seen)

@@ -184,8 +184,10 @@ class SAC(SB3SAC):
         self._mib_params = list(policy.mib_parameters())
 
     def _augment(self, observations: dict[str, th.Tensor]) -> dict[str, th.Tensor]:
-        images = {key: random_shift(observations[key], self.image_pad) for key in self.policy.encoder.image_keys}
-        return {**observations, **images}
+        # Only the encoder's keys go on (Non-Img must not pay for scaling images it never reads).
+        encoder = self.policy.encoder
+        images = {key: random_shift(observations[key], self.image_pad) for key in encoder.image_keys}
+        return {**{key: observations[key] for key in encoder.vector_keys}, **images}
 
     def _preprocess(self, observations: dict[str, th.Tensor]) -> dict[str, th.Tensor]:
         return preprocess_obs(observations, self.observation_space, self.policy.normalize_images)  # type: ignore[return-value]
