@@ -24,7 +24,6 @@ LayerNorm head; here no actor gradient reaches any encoder parameter.
 
 from __future__ import annotations
 
-from collections import defaultdict
 from collections.abc import Sequence
 from typing import Any, ClassVar
 
@@ -33,7 +32,6 @@ from gymnasium import spaces
 from stable_baselines3.common.policies import BasePolicy
 from stable_baselines3.common.torch_layers import BaseFeaturesExtractor
 from stable_baselines3.common.type_aliases import GymEnv, Schedule
-from stable_baselines3.common.utils import polyak_update
 from torch import nn
 
 from sb3_mib.augment import random_shift
@@ -210,12 +208,7 @@ class ConcatSAC(SAC):
 
     def train(self, gradient_steps: int, batch_size: int = 64) -> None:
         policy = self.policy
-        policy.set_training_mode(True)
-        optimizers: list[th.optim.Optimizer] = [policy.actor.optimizer, policy.critic.optimizer]
-        if self.ent_coef_optimizer is not None:
-            optimizers.append(self.ent_coef_optimizer)
-        self._update_learning_rate(optimizers)
-        metrics: dict[str, list[th.Tensor]] = defaultdict(list)
+        metrics = self._begin_train()
         n_q = self.q_augmentations
 
         for gradient_step in range(gradient_steps):
@@ -235,29 +228,10 @@ class ConcatSAC(SAC):
             first = features[: data.actions.shape[0]]
 
             auxiliary = self._auxiliary_loss(first, data.actions, next_inputs, metrics)
-            if auxiliary is None:
-                self._step(policy.critic.optimizer, self._critic_params, th.autograd.grad(critic_loss, self._critic_params))
-            else:
-                # Both losses differentiate the same forward pass; each optimizer steps its own parameters (as MIB).
-                critic_grads = th.autograd.grad(critic_loss, self._critic_params, retain_graph=True)
-                auxiliary_grads = th.autograd.grad(auxiliary, self._auxiliary_params)
-                self._step(policy.critic.optimizer, self._critic_params, critic_grads)
-                self._step(self.auxiliary_optimizer, self._auxiliary_params, auxiliary_grads)  # type: ignore[arg-type]
+            self._update_critic(critic_loss, auxiliary, self.auxiliary_optimizer, self._auxiliary_params)
+            self._update_actor_and_targets(step, first, ent_coef, metrics)
 
-            # Actor and temperature on the detached features (the actor never trains the encoder).
-            if step % self.actor_update_interval == 0:
-                self._update_actor_and_temperature(first.detach(), ent_coef, metrics)
-
-            if step % self.target_update_interval == 0:
-                polyak_update(self._q_params, self._q_target_params, self.tau)
-                polyak_update(self._encoder_params, self._encoder_target_params, self.encoder_tau)
-
-        self._n_updates += gradient_steps
-        self.logger.record("train/n_updates", self._n_updates, exclude="tensorboard")
-        names = list(metrics)
-        means = th.stack([th.stack(metrics[name]).float().mean() for name in names]).cpu().numpy()
-        for name, value in zip(names, means, strict=True):
-            self.logger.record(f"train/{name}", float(value))
+        self._end_train(gradient_steps, metrics)
 
     def _excluded_save_params(self) -> list[str]:
         # The MIB arguments sb3_mib.SAC sets are meaningless here; __init__ sets them again on load.

@@ -12,6 +12,7 @@ and temperature updated every 2 gradient steps, initial temperature 0.1.
 from __future__ import annotations
 
 from collections import defaultdict
+from collections.abc import Sequence
 from typing import Any, ClassVar, TypeVar
 
 import torch as th
@@ -193,7 +194,7 @@ class SAC(SB3SAC):
         return preprocess_obs(observations, self.observation_space, self.policy.normalize_images)  # type: ignore[return-value]
 
     @staticmethod
-    def _step(optimizer: th.optim.Optimizer, params: list[th.Tensor], grads: tuple[th.Tensor, ...]) -> None:
+    def _step(optimizer: th.optim.Optimizer, params: Sequence[th.Tensor], grads: tuple[th.Tensor, ...]) -> None:
         for param, grad in zip(params, grads, strict=True):
             param.grad = grad
         optimizer.step()
@@ -202,12 +203,7 @@ class SAC(SB3SAC):
         if not self.is_mib:
             return super().train(gradient_steps, batch_size)
         policy, actor = self.policy, self.policy.actor
-        policy.set_training_mode(True)
-        optimizers: list[th.optim.Optimizer] = [actor.optimizer, policy.critic.optimizer]
-        if self.ent_coef_optimizer is not None:
-            optimizers.append(self.ent_coef_optimizer)
-        self._update_learning_rate(optimizers)
-        metrics: dict[str, list[th.Tensor]] = defaultdict(list)
+        metrics = self._begin_train()
 
         for gradient_step in range(gradient_steps):
             step = self._n_updates + gradient_step
@@ -229,27 +225,59 @@ class SAC(SB3SAC):
             critic_loss = (policy.q_values(joint, data.actions) - target_q).pow(2).mean(dim=0).sum()
             metrics["critic_loss"].append(critic_loss.detach())
 
-            if self.mib_loss:
-                mib_loss = self._mib_loss(joint, data.actions, next_joint_target, metrics)
-                critic_grads = th.autograd.grad(critic_loss, self._critic_params, retain_graph=True)
-                mib_grads = th.autograd.grad(mib_loss, self._mib_params)
-                self._step(policy.critic.optimizer, self._critic_params, critic_grads)
-                self._step(self.mib_optimizer, self._mib_params, mib_grads)  # type: ignore[arg-type]
-            else:
-                self._step(policy.critic.optimizer, self._critic_params, th.autograd.grad(critic_loss, self._critic_params))
+            mib_loss = self._mib_loss(joint, data.actions, next_joint_target, metrics) if self.mib_loss else None
+            self._update_critic(critic_loss, mib_loss, self.mib_optimizer, self._mib_params)
 
-            # Actor and temperature on the detached j_t (the actor never trains the encoders).
-            if step % self.actor_update_interval == 0:
-                self._update_actor_and_temperature(joint.detach(), ent_coef, metrics)
+            # Actor and temperature on the detached j_t; EMA of the targets at the paper's two rates.
+            self._update_actor_and_targets(step, joint, ent_coef, metrics)
 
-            # EMA of the targets at the paper's two rates.
-            if step % self.target_update_interval == 0:
-                polyak_update(self._q_params, self._q_target_params, self.tau)
-                polyak_update(self._encoder_params, self._encoder_target_params, self.encoder_tau)
+        self._end_train(gradient_steps, metrics)
 
+    # The steps of train() that MIB and the concatenation baselines (sb3_mib.baselines.common) share.
+
+    def _begin_train(self) -> dict[str, list[th.Tensor]]:
+        """Training mode and SB3's learning-rate schedule (actor, critic, temperature); returns the metric store."""
+        self.policy.set_training_mode(True)
+        optimizers: list[th.optim.Optimizer] = [self.policy.actor.optimizer, self.policy.critic.optimizer]
+        if self.ent_coef_optimizer is not None:
+            optimizers.append(self.ent_coef_optimizer)
+        self._update_learning_rate(optimizers)
+        return defaultdict(list)
+
+    def _update_critic(
+        self,
+        critic_loss: th.Tensor,
+        auxiliary_loss: th.Tensor | None = None,
+        auxiliary_optimizer: th.optim.Optimizer | None = None,
+        auxiliary_params: Sequence[th.Tensor] | None = None,
+    ) -> None:
+        """Step the critic's optimizer on the critic loss and, when given, a second optimizer on a representation
+        loss. Both gradients are taken from the same forward pass before either step, so each Adam gets its own
+        loss's gradient (CURL's and SAC-AE's separate encoder updates)."""
+        if auxiliary_loss is None:
+            self._step(self.policy.critic.optimizer, self._critic_params, th.autograd.grad(critic_loss, self._critic_params))
+            return
+        assert auxiliary_optimizer is not None and auxiliary_params is not None
+        critic_grads = th.autograd.grad(critic_loss, self._critic_params, retain_graph=True)
+        auxiliary_grads = th.autograd.grad(auxiliary_loss, auxiliary_params)
+        self._step(self.policy.critic.optimizer, self._critic_params, critic_grads)
+        self._step(auxiliary_optimizer, auxiliary_params, auxiliary_grads)
+
+    def _update_actor_and_targets(
+        self, step: int, features: th.Tensor, ent_coef: th.Tensor, metrics: dict[str, list[th.Tensor]]
+    ) -> None:
+        """Every ``actor_update_interval`` steps the actor and temperature (on detached features: the actor never
+        trains the encoders); every ``target_update_interval`` steps the EMA of the Q networks and the encoders."""
+        if step % self.actor_update_interval == 0:
+            self._update_actor_and_temperature(features.detach(), ent_coef, metrics)
+        if step % self.target_update_interval == 0:
+            polyak_update(self._q_params, self._q_target_params, self.tau)
+            polyak_update(self._encoder_params, self._encoder_target_params, self.encoder_tau)
+
+    def _end_train(self, gradient_steps: int, metrics: dict[str, list[th.Tensor]]) -> None:
+        """Count the updates and log the metrics' means, with one device-to-host transfer for all of them."""
         self._n_updates += gradient_steps
         self.logger.record("train/n_updates", self._n_updates, exclude="tensorboard")
-        # One device-to-host transfer for all the metrics of this call.
         names = list(metrics)
         means = th.stack([th.stack(metrics[name]).float().mean() for name in names]).cpu().numpy()
         for name, value in zip(names, means, strict=True):
