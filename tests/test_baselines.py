@@ -274,13 +274,17 @@ def test_db_loss_is_the_weighted_sum_of_its_terms():
     assert values["train/db_kl"] >= 0 and 0 <= values["train/db_info_nce_accuracy"] <= 1
 
 
-def test_db_loss_falls():
-    model = filled(make_tiny("db_sac", learning_starts=300, db_learning_rate=1e-3))
+@pytest.mark.parametrize(
+    "name, learning_rate, metric, margin",
+    [("db_sac", "db_learning_rate", "db_loss", 0.1), ("mummi_sac", "mummi_learning_rate", "mummi_loss", 0.3)],
+)
+def test_auxiliary_loss_falls(name, learning_rate, metric, margin):
+    model = filled(make_tiny(name, learning_starts=300, **{learning_rate: 1e-3}))
     history = []
     for _ in range(15):
         model.train(gradient_steps=10, batch_size=BATCH)
-        history.append(model.logger.name_to_value["train/db_loss"])
-    assert np.mean(history[-3:]) < np.mean(history[:3]) - 0.1, history
+        history.append(model.logger.name_to_value[f"train/{metric}"])
+    assert np.mean(history[-3:]) < np.mean(history[:3]) - margin, history
 
 
 def test_db_target_projection_head_moves_with_the_target_encoder():
@@ -316,15 +320,6 @@ def test_mummi_loss_is_the_infonce_of_the_joint_against_each_expert():
     values = model.logger.name_to_value
     expected = 0.5 * (values["train/mummi_info_nce_image"] + values["train/mummi_info_nce_proprio"])
     assert values["train/mummi_loss"] == pytest.approx(expected, rel=1e-5)
-
-
-def test_mummi_loss_falls():
-    model = filled(make_tiny("mummi_sac", learning_starts=300, mummi_learning_rate=1e-3))
-    history = []
-    for _ in range(15):
-        model.train(gradient_steps=10, batch_size=BATCH)
-        history.append(model.logger.name_to_value["train/mummi_loss"])
-    assert np.mean(history[-3:]) < np.mean(history[:3]) - 0.3, history
 
 
 def test_registry_names_reach_the_right_switches():
