@@ -15,7 +15,9 @@ but SAC-AE's code (which the paper says it uses) has stride 2 in the first; we f
 
 from __future__ import annotations
 
+import copy
 from collections.abc import Sequence
+from typing import TypeVar
 
 import numpy as np
 import torch as th
@@ -41,6 +43,9 @@ def sac_ae_weight_init(module: nn.Module) -> None:
         nn.init.orthogonal_(module.weight.data[:, :, mid, mid], gain=nn.init.calculate_gain("relu"))
 
 
+ExtractorT = TypeVar("ExtractorT", bound=nn.Module)
+
+
 class ConvEncoder(nn.Module):
     """SAC-AE's image encoder: 4 conv layers (32 filters, 3x3, stride 2 then 1), Linear, LayerNorm, tanh.
 
@@ -62,10 +67,36 @@ class ConvEncoder(nn.Module):
         self.head = nn.Sequential(nn.Linear(n_flatten, feature_dim), nn.LayerNorm(feature_dim), nn.Tanh())
         # Channels-last convolutions: measured 1.35x faster MIB updates on CPU (oneDNN), neutral elsewhere.
         self.convs.to(memory_format=th.channels_last)  # type: ignore[call-overload]
+        # True in the actor's copy of SAC-AE's routing: the convs are the critic's, and no actor gradient reaches them.
+        self.detach_convs = False
 
     def forward(self, image: th.Tensor) -> th.Tensor:
         # `image` is already scaled to [0, 1] by SB3's preprocess_obs.
-        return self.head(self.convs(image.contiguous(memory_format=th.channels_last)))
+        image = image.contiguous(memory_format=th.channels_last)
+        if self.detach_convs:
+            with th.no_grad():
+                features = self.convs(image)
+            return self.head(features)
+        return self.head(self.convs(image))
+
+
+def tied_conv_copy(extractor: ExtractorT) -> ExtractorT:
+    """SAC-AE's actor encoder: a copy of ``extractor`` that shares (ties) its conv trunks and reads them detached.
+
+    Everything above the convs (each image's Linear + LayerNorm + tanh head, the vector encoders, the fusion) is
+    the actor's own, initialised from ``extractor``'s, so that only the actor loss trains it; the convs stay the
+    critic's, trained by the critic (and representation) losses only (Yarats et al., SAC-AE, Sec. 6).
+
+    :param extractor: the critic's features extractor; any module whose images go through :class:`ConvEncoder`
+    :return: the actor's extractor; its ``convs`` are the very modules of ``extractor``
+    """
+    actor_extractor = copy.deepcopy(extractor)
+    originals = dict(extractor.named_modules())
+    for name, module in list(actor_extractor.named_modules()):
+        if isinstance(module, ConvEncoder):
+            module.convs = originals[name].convs  # type: ignore[union-attr]
+            module.detach_convs = True
+    return actor_extractor
 
 
 class VectorEncoder(nn.Sequential):

@@ -197,7 +197,8 @@ def test_multi_input_policy_behaves_as_sb3_sac():
         policy_kwargs={"net_arch": [16], "features_extractor_class": MIBExtractor,
                        "features_extractor_kwargs": TINY_POLICY_KWARGS["features_extractor_kwargs"]},
     )  # fmt: skip
-    ours = SAC("MultiInputPolicy", TinyMultimodalEnv(), **copy.deepcopy(kwargs)).learn(80)
+    with pytest.warns(UserWarning, match="counts it within each call"):  # as SB3 counts it, 2 acts as 1 here
+        ours = SAC("MultiInputPolicy", TinyMultimodalEnv(), **copy.deepcopy(kwargs)).learn(80)
     stock = stable_baselines3.SAC("MultiInputPolicy", TinyMultimodalEnv(), **copy.deepcopy(kwargs)).learn(80)
     assert ours.mib_optimizer is None
     for a, b in zip(ours.policy.state_dict().values(), stock.policy.state_dict().values(), strict=True):

@@ -17,9 +17,9 @@ Two hooks let a baseline add its representation learning without a second train 
 critic's features are computed; MuMMI fuses its experts there) and ``_auxiliary_loss`` (a loss minimised by
 ``auxiliary_optimizer`` over ``_auxiliary_params`` from the same forward pass; DB and MuMMI).
 
-One simplification shared with MIB (as DrQ-v2): the actor uses the critic's encoder, detached as a whole. SAC-AE
-and DrQ tie only the conv layers and let the actor loss train the actor's own copy of the encoder's Linear +
-LayerNorm head; here no actor gradient reaches any encoder parameter.
+What the actor reads is the policy's ``actor_encoder``, as for MIB: by default (``"shared"``) the critic's s_t,
+detached as a whole, so that no actor gradient reaches any encoder parameter; with ``"sac_ae"`` (SAC-AE's and
+DrQ's code) its own copy of the encoder above the conv trunks, trained by the actor loss, on the tied convs.
 """
 
 from __future__ import annotations
@@ -183,7 +183,7 @@ class ConcatSAC(SAC):
         """The soft TD target averaged over the K augmented copies in ``next_inputs`` (DrQ's Eq. for y); ``[B, 1]``."""
         policy = self.policy
         with th.no_grad():
-            next_actions, next_log_prob = policy.actor.action_log_prob_from_features(policy.encoder(next_inputs))
+            next_actions, next_log_prob = policy.actor.action_log_prob_from_features(policy.actor_extractor(next_inputs))
             next_q = (
                 policy.q_values(policy.target_encoder(next_inputs), next_actions, target=True).min(dim=1, keepdim=True).values
             )
@@ -220,16 +220,19 @@ class ConcatSAC(SAC):
             next_inputs = self._augmented(data.next_observations, self.target_augmentations)  # type: ignore[arg-type]
             target_q = self._target_q(next_inputs, data.rewards, data.dones, discounts, ent_coef)
             # M augmented copies of the observation in one batch; the first copy also feeds the actor.
-            features = self._encode(self._augmented(data.observations, n_q))  # type: ignore[arg-type]
+            inputs = self._augmented(data.observations, n_q)  # type: ignore[arg-type]
+            features = self._encode(inputs)
             current_q = policy.q_values(features, _repeat(data.actions, n_q))
             # SAC-AE's critic loss (sum over the Q networks of their MSE), averaged over the M copies (DrQ).
             critic_loss = (current_q - _repeat(target_q, n_q)).pow(2).mean(dim=0).sum()
             metrics["critic_loss"].append(critic_loss.detach())
-            first = features[: data.actions.shape[0]]
+            batch = data.actions.shape[0]
+            first = features[:batch]
 
             auxiliary = self._auxiliary_loss(first, data.actions, next_inputs, metrics)
             self._update_critic(critic_loss, auxiliary, self.auxiliary_optimizer, self._auxiliary_params)
-            self._update_actor_and_targets(step, first, ent_coef, metrics)
+            first_inputs = {key: value[:batch] for key, value in inputs.items()}
+            self._update_actor_and_targets(step, first, first_inputs, ent_coef, metrics)
 
         self._end_train(gradient_steps, metrics)
 

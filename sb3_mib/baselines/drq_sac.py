@@ -14,7 +14,8 @@ Settings from DrQ's ``config.yaml`` where they differ from the MIB defaults: one
 critic target including its encoder (``encoder_tau=0.01``), and Adam's default betas for the temperature. The
 rest (lr 1e-3, initial temperature 0.1, actor and target every 2 steps, hidden 1024, log-std in [-10, 2]) is
 the same. Batch size is per task, as for MIB (DrQ used 512 on DMC). As in all our baselines, the actor uses
-the critic's encoder detached as a whole (DrQ ties only the conv layers).
+the critic's encoder detached as a whole by default; DrQ's code ties only the conv layers and gives the actor
+its own head, which is ``policy_kwargs={"actor_encoder": "sac_ae"}``.
 """
 
 from __future__ import annotations

@@ -1,19 +1,31 @@
 """MIBPolicy: SAC's actor and critic on the MIB joint representation j_t, plus the MIB heads.
 
-Gradient routing follows SAC-AE (and the paper, Sec. 4.3): the critic loss and the MIB loss train the
-encoders; the actor sees j_t detached. SB3's ``share_features_extractor=True`` does the opposite (the
-actor loss trains the shared extractor and the critic's copy runs without gradient), so this policy
-exposes feature-level methods (:meth:`MIBActor.action_log_prob_from_features`, :meth:`MIBPolicy.q_values`)
-that :class:`sb3_mib.SAC` calls with the features it computed once.
+Gradient routing follows the paper (Sec. 4.3: the policy and the critic take j_t) and SAC-AE's training of the
+encoder: the critic loss and the MIB loss train the encoders; the actor loss never does. SB3's
+``share_features_extractor=True`` does the opposite (the actor loss trains the shared extractor and the critic's
+copy runs without gradient), so this policy exposes feature-level methods
+(:meth:`MIBActor.action_log_prob_from_features`, :meth:`MIBPolicy.q_values`) that :class:`sb3_mib.SAC` calls with
+the features it computed once.
+
+What the actor reads is ``actor_encoder``:
+
+- ``"shared"`` (default, the paper's text): the critic's j_t, detached as a whole; no encoder of the actor's own.
+- ``"sac_ae"`` (SAC-AE's and DrQ's code): the actor has its own copy of everything above the conv trunks (image
+  heads, vector encoders, fusion), initialised from the critic's and trained by the actor loss only; the conv
+  trunks are tied to the critic's and read detached.
 
 Modules (online; targets are EMA copies):
 
     encoder          MIBExtractor: e_i, e_p, fusion f, stochastic encoder d_psi   target: critic_target.features_extractor
-    actor            MLP on j_t (detached), tanh-squashed Gaussian, log-std in [-10, 2]
+    actor            MLP on j_t, tanh-squashed Gaussian, log-std in [-10, 2]; its features_extractor is the encoder
+                     ("shared") or its copy with tied convs ("sac_ae")
     critic           two Q MLPs on (j_t, a), sharing the encoder                   target: critic_target (Q EMA 0.01)
     prediction_head  m_eta: Linear(|z| + |A|, 50)
     projection_head  l_delta: Linear(50, 1024) ReLU Linear(1024, 50)              target: projection_head_target
     score_weight     W, a learnable 50 x 50 matrix
+
+Every Linear and Conv2d layer starts from SAC-AE's initialisation (orthogonal, zero biases), the actor's and the Q
+networks' included, before the targets are copied.
 """
 
 from __future__ import annotations
@@ -22,7 +34,7 @@ import contextvars
 import copy
 import warnings
 from collections.abc import Iterator
-from typing import Any
+from typing import Any, TypeVar
 
 import torch as th
 from gymnasium import spaces
@@ -32,9 +44,12 @@ from stable_baselines3.common.type_aliases import PyTorchObs, Schedule
 from stable_baselines3.sac.policies import Actor, SACPolicy
 from torch import nn
 
-from sb3_mib.encoders import MIBExtractor, sac_ae_weight_init
+from sb3_mib.encoders import MIBExtractor, sac_ae_weight_init, tied_conv_copy
 
-# Set by sb3_mib.SAC while it builds its policy, so that other algorithms get a clear warning.
+ACTOR_ENCODERS = ("shared", "sac_ae")
+SelfMIBPolicy = TypeVar("SelfMIBPolicy", bound="MIBPolicy")
+
+# Set by sb3_mib.SAC while it builds its policy (and by MIBPolicy.load), so that other algorithms get a clear warning.
 building_for_mib: contextvars.ContextVar[bool] = contextvars.ContextVar("building_for_mib", default=False)
 
 
@@ -71,11 +86,12 @@ class MIBActor(Actor):
 
 
 class SharedEncoderPolicy(SACPolicy):
-    """SAC-AE's routing on one shared encoder: the critic loss trains the encoder, the actor sees its features detached.
+    """SAC-AE's routing on one encoder: the critic loss trains the encoder, no actor gradient reaches it.
 
-    The actor's optimizer holds only the actor's own layers; the critic's holds the Q networks and the encoder
-    (minus ``critic_excluded_prefixes``); the critic target keeps its own EMA copy of the encoder, the target
-    encoder. :class:`MIBPolicy` and the baselines' ``ConcatPolicy`` add only their extractor and heads.
+    The actor's optimizer holds only the actor's own layers (with ``actor_encoder="sac_ae"``, also its copy of the
+    encoder above the tied convs); the critic's holds the Q networks and the encoder (minus
+    ``critic_excluded_prefixes``); the critic target keeps its own EMA copy of the encoder, the target encoder.
+    :class:`MIBPolicy` and the baselines' ``ConcatPolicy`` add only their extractor and heads.
 
     :param observation_space: a Dict space with the image and vector keys named in ``features_extractor_kwargs``
     :param action_space: a Box action space
@@ -91,12 +107,15 @@ class SharedEncoderPolicy(SACPolicy):
     :param optimizer_class: optimizer of the actor and the critic
     :param optimizer_kwargs: its extra arguments (default for Adam: ``{"fused": True}``, one kernel per step)
     :param n_critics: number of Q networks (2)
-    :param share_features_extractor: must stay True: actor and critic share one encoder
+    :param share_features_extractor: must stay True: actor and critic share one encoder (or its conv trunks)
+    :param actor_encoder: what the actor reads: ``"shared"``, the critic's features detached as a whole (default);
+        ``"sac_ae"``, its own copy of the encoder above the conv trunks, which stay tied to the critic's (SAC-AE)
     :param kwargs: other :class:`SACPolicy` arguments (``log_std_init``, ...)
     """
 
     actor: MIBActor
-    # Parameter-name prefixes of the critic that its optimizer leaves out (e.g. MIB's stochastic encoder).
+    # Parameter-name prefixes of the extractor that the features do not pass through (e.g. MIB's stochastic
+    # encoder): neither the critic's optimizer nor the actor's holds them.
     critic_excluded_prefixes: tuple[str, ...] = ()
 
     def __init__(
@@ -116,9 +135,13 @@ class SharedEncoderPolicy(SACPolicy):
         optimizer_kwargs: dict[str, Any] | None = None,
         n_critics: int = 2,
         share_features_extractor: bool = True,
+        actor_encoder: str = "shared",
         **kwargs: Any,
     ):
         name = type(self).__name__
+        if actor_encoder not in ACTOR_ENCODERS:
+            raise ValueError(f"actor_encoder must be one of {ACTOR_ENCODERS}, got {actor_encoder!r}.")
+        self.actor_encoder = actor_encoder
         if not isinstance(observation_space, spaces.Dict):
             raise ValueError(f"{name} needs a Dict observation space with an image and a vector key; got {observation_space}.")
         if kwargs.get("use_sde"):
@@ -152,10 +175,21 @@ class SharedEncoderPolicy(SACPolicy):
     def _build(self, lr_schedule: Schedule) -> None:
         self.actor = self.make_actor()
         self.encoder = self.actor.features_extractor
-        # The actor sees the features detached: its optimizer holds the actor's own layers only.
-        actor_parameters = [p for n, p in self.actor.named_parameters() if not n.startswith("features_extractor.")]
-        self.actor.optimizer = self.optimizer_class(actor_parameters, lr=lr_schedule(1), **self.optimizer_kwargs)  # type: ignore[call-arg]
         self.critic = self.make_critic(features_extractor=self.encoder)
+        # SAC-AE initialises the whole actor and critic (the encoder did so itself); before any copy is taken.
+        heads: list[nn.Module] = [self.actor.latent_pi, self.actor.mu, self.actor.log_std, *self.critic.q_networks]  # type: ignore[list-item]
+        for module in heads:
+            module.apply(sac_ae_weight_init)
+        if self.actor_encoder == "sac_ae":
+            self.actor.features_extractor = tied_conv_copy(self.encoder)
+        # The actor's optimizer: its own layers (and its own encoder copy), never a parameter of the critic's encoder.
+        encoder_ids = {id(p) for p in self.encoder.parameters()}
+        actor_parameters = [
+            p
+            for n, p in self.actor.named_parameters()
+            if id(p) not in encoder_ids and not n.startswith(self.critic_excluded_prefixes)
+        ]
+        self.actor.optimizer = self.optimizer_class(actor_parameters, lr=lr_schedule(1), **self.optimizer_kwargs)  # type: ignore[call-arg]
         # The critic loss trains the Q networks and the encoder (SAC-AE).
         critic_parameters = [p for n, p in self.critic.named_parameters() if not n.startswith(self.critic_excluded_prefixes)]
         self.critic.optimizer = self.optimizer_class(critic_parameters, lr=lr_schedule(1), **self.optimizer_kwargs)  # type: ignore[call-arg]
@@ -171,8 +205,13 @@ class SharedEncoderPolicy(SACPolicy):
 
     def _get_constructor_parameters(self) -> dict[str, Any]:
         data = super()._get_constructor_parameters()
-        data["log_std_bounds"] = self.log_std_bounds
+        data.update(log_std_bounds=self.log_std_bounds, actor_encoder=self.actor_encoder)
         return data
+
+    @property
+    def actor_extractor(self) -> BaseFeaturesExtractor:
+        """What the actor reads observations with: the encoder (``"shared"``) or its copy with tied convs (``"sac_ae"``)."""
+        return self.actor.features_extractor
 
     @property
     def target_encoder(self) -> BaseFeaturesExtractor:
@@ -219,6 +258,15 @@ class MIBPolicy(SharedEncoderPolicy):
         super().__init__(
             observation_space, action_space, lr_schedule, features_extractor_class=features_extractor_class, **kwargs
         )
+
+    @classmethod
+    def load(cls: type[SelfMIBPolicy], path: str, device: th.device | str = "auto") -> SelfMIBPolicy:
+        """Load a policy saved with ``policy.save(path)``, for inference (no warning: nothing is trained here)."""
+        token = building_for_mib.set(True)
+        try:
+            return super().load(path, device)
+        finally:
+            building_for_mib.reset(token)
 
     def _build(self, lr_schedule: Schedule) -> None:
         super()._build(lr_schedule)

@@ -6,11 +6,14 @@ SB3's own ``SAC.train``.
 
 Defaults are the paper's (Table A.1 and the SAC-AE settings it inherits), not SB3's: lr 1e-3, buffer
 100K, 1000 random steps, batch 128, Q target EMA 0.01 and encoder EMA 0.05 every 2 gradient steps, actor
-and temperature updated every 2 gradient steps, initial temperature 0.1.
+and temperature updated every 2 gradient steps, initial temperature 0.1. The two intervals count gradient
+steps across ``train()`` calls; with another policy SB3's ``train()`` counts within each call, so its target
+interval defaults to SB3's 1 there (see ``target_update_interval``).
 """
 
 from __future__ import annotations
 
+import warnings
 from collections import defaultdict
 from collections.abc import Sequence
 from typing import Any, ClassVar, TypeVar
@@ -28,7 +31,7 @@ from stable_baselines3.sac.policies import SACPolicy
 from sb3_mib import losses
 from sb3_mib.augment import random_shift
 from sb3_mib.buffers import FrameStackReplayBuffer
-from sb3_mib.mib.policies import MIBPolicy, building_for_mib
+from sb3_mib.mib.policies import MIBPolicy, SharedEncoderPolicy, building_for_mib
 
 SelfSAC = TypeVar("SelfSAC", bound="SAC")
 
@@ -45,6 +48,10 @@ class SAC(SB3SAC):
     :param encoder_tau: EMA rate of the target encoders and the target projection head (0.05)
     :param actor_update_interval: update the actor and the temperature every this many gradient steps (2)
     :param image_pad: random-shift padding in pixels for image keys (4; 0 turns augmentation off)
+    :param target_update_interval: update the target networks every this many gradient steps. Default: 2 (the
+        paper's) with sb3-mib's policies (``"MIBPolicy"`` and the baselines'), whose ``train()`` counts gradient
+        steps across calls; 1 (SB3's) with other policies, since SB3's ``train()`` counts within each call, where
+        any interval acts as 1 at ``gradient_steps=1`` (a warning says so if one is given)
 
     With ``"MIBPolicy"`` and an env that exposes ``frame_stack`` (all sb3-mib tasks), the replay buffer defaults
     to :class:`~sb3_mib.buffers.FrameStackReplayBuffer`, which stores each frame once (about 5.9x less memory than
@@ -75,7 +82,7 @@ class SAC(SB3SAC):
         optimize_memory_usage: bool = False,
         n_steps: int = 1,
         ent_coef: str | float = "auto_0.1",
-        target_update_interval: int = 2,
+        target_update_interval: int | None = None,
         target_entropy: str | float = "auto",
         use_sde: bool = False,
         sde_sample_freq: int = -1,
@@ -100,7 +107,7 @@ class SAC(SB3SAC):
             raise ValueError(f"encoder_tau must be in (0, 1], got {encoder_tau}.")
         if image_pad < 0:
             raise ValueError(f"image_pad must be >= 0 pixels, got {image_pad}.")
-        if actor_update_interval < 1 or target_update_interval < 1:
+        if actor_update_interval < 1 or (target_update_interval is not None and target_update_interval < 1):
             raise ValueError("actor_update_interval and target_update_interval must be >= 1.")
         self.kl_coef = kl_coef
         self.mib_loss = mib_loss
@@ -126,7 +133,7 @@ class SAC(SB3SAC):
             optimize_memory_usage=optimize_memory_usage,
             n_steps=n_steps,
             ent_coef=ent_coef,
-            target_update_interval=target_update_interval,
+            target_update_interval=1 if target_update_interval is None else target_update_interval,
             target_entropy=target_entropy,
             use_sde=use_sde,
             sde_sample_freq=sde_sample_freq,
@@ -139,6 +146,16 @@ class SAC(SB3SAC):
             device=device,
             _init_setup_model=False,
         )
+        counts_across_calls = issubclass(self.policy_class, SharedEncoderPolicy)
+        if target_update_interval is None:
+            self.target_update_interval = 2 if counts_across_calls else 1
+        elif target_update_interval > 1 and not counts_across_calls and self.gradient_steps < target_update_interval:
+            warnings.warn(
+                f"target_update_interval={target_update_interval} with {self.policy_class.__name__}: SB3's train() counts "
+                f"it within each call of gradient_steps={self.gradient_steps}, so targets update at every call. "
+                "Raise gradient_steps, or use sb3-mib's policies, whose train() counts across calls.",
+                stacklevel=2,
+            )
         if _init_setup_model:
             self._setup_model()
 
@@ -214,10 +231,11 @@ class SAC(SB3SAC):
             ent_coef = th.exp(self.log_ent_coef.detach()) if self.log_ent_coef is not None else self.ent_coef_tensor
 
             # Joint representation j_t (Eq. "encoding"), computed once and shared by the critic and MIB losses.
-            joint = policy.encoder(self._preprocess(obs))
+            inputs = self._preprocess(obs)
+            joint = policy.encoder(inputs)
             with th.no_grad():
                 next_inputs = self._preprocess(next_obs)  # scaled once for both the online and the target encoder
-                next_actions, next_log_prob = actor.action_log_prob_from_features(policy.encoder(next_inputs))
+                next_actions, next_log_prob = actor.action_log_prob_from_features(policy.actor_extractor(next_inputs))
                 next_joint_target = policy.target_encoder(next_inputs)
                 next_q = policy.q_values(next_joint_target, next_actions, target=True).min(dim=1, keepdim=True).values
                 target_q = data.rewards + (1 - data.dones) * discounts * (next_q - ent_coef * next_log_prob.reshape(-1, 1))
@@ -228,8 +246,8 @@ class SAC(SB3SAC):
             mib_loss = self._mib_loss(joint, data.actions, next_joint_target, metrics) if self.mib_loss else None
             self._update_critic(critic_loss, mib_loss, self.mib_optimizer, self._mib_params)
 
-            # Actor and temperature on the detached j_t; EMA of the targets at the paper's two rates.
-            self._update_actor_and_targets(step, joint, ent_coef, metrics)
+            # Actor and temperature (no gradient into the critic's encoder); EMA of the targets at the paper's two rates.
+            self._update_actor_and_targets(step, joint, inputs, ent_coef, metrics)
 
         self._end_train(gradient_steps, metrics)
 
@@ -264,12 +282,25 @@ class SAC(SB3SAC):
         self._step(auxiliary_optimizer, auxiliary_params, auxiliary_grads)
 
     def _update_actor_and_targets(
-        self, step: int, features: th.Tensor, ent_coef: th.Tensor, metrics: dict[str, list[th.Tensor]]
+        self,
+        step: int,
+        features: th.Tensor,
+        inputs: dict[str, th.Tensor],
+        ent_coef: th.Tensor,
+        metrics: dict[str, list[th.Tensor]],
     ) -> None:
-        """Every ``actor_update_interval`` steps the actor and temperature (on detached features: the actor never
-        trains the encoders); every ``target_update_interval`` steps the EMA of the Q networks and the encoders."""
+        """Every ``actor_update_interval`` steps the actor and temperature; every ``target_update_interval`` steps the
+        EMA of the Q networks and the encoders.
+
+        The Q networks judge the actor's actions on the critic's ``features``, detached; the actor reads the same
+        features (``actor_encoder="shared"``) or its own copy of the encoder on ``inputs``, whose conv trunks are
+        read detached (``"sac_ae"``). Either way no actor gradient reaches the critic's encoder.
+        """
         if step % self.actor_update_interval == 0:
-            self._update_actor_and_temperature(features.detach(), ent_coef, metrics)
+            q_features = features.detach()
+            shared = self.policy.actor_encoder == "shared"
+            actor_features = q_features if shared else self.policy.actor_extractor(inputs)
+            self._update_actor_and_temperature(actor_features, q_features, ent_coef, metrics)
         if step % self.target_update_interval == 0:
             polyak_update(self._q_params, self._q_target_params, self.tau)
             polyak_update(self._encoder_params, self._encoder_target_params, self.encoder_tau)
@@ -305,12 +336,12 @@ class SAC(SB3SAC):
         return loss
 
     def _update_actor_and_temperature(
-        self, joint: th.Tensor, ent_coef: th.Tensor, metrics: dict[str, list[th.Tensor]]
+        self, actor_features: th.Tensor, q_features: th.Tensor, ent_coef: th.Tensor, metrics: dict[str, list[th.Tensor]]
     ) -> None:
         policy = self.policy
-        actions_pi, log_prob = policy.actor.action_log_prob_from_features(joint)
+        actions_pi, log_prob = policy.actor.action_log_prob_from_features(actor_features)
         log_prob = log_prob.reshape(-1, 1)
-        min_q_pi = policy.q_values(joint, actions_pi).min(dim=1, keepdim=True).values
+        min_q_pi = policy.q_values(q_features, actions_pi).min(dim=1, keepdim=True).values
         actor_loss = (ent_coef * log_prob - min_q_pi).mean()
         self._step(policy.actor.optimizer, self._actor_params, th.autograd.grad(actor_loss, self._actor_params))
         metrics["actor_loss"].append(actor_loss.detach())
