@@ -1,4 +1,4 @@
-"""Tests of the tasks (sb3_mib.envs): spaces, hurdles, camera, seeding, episodes, rewards, perturbations, errors.
+"""Tests of the tasks (sb3_mib.envs): spaces, hurdles, walls, camera, seeding, episodes, rewards, perturbations, errors.
 
 Small images (16-32 px) and ``render_quality="fast"`` keep the file at well under a minute on 2 CPU cores.
 """
@@ -17,7 +17,7 @@ import pytest
 import sb3_mib
 from sb3_mib.envs import rendering
 from sb3_mib.envs.egocentric import TASKS, EgocentricEnv, make_env
-from sb3_mib.envs.hurdles import HURDLE_HALF_HEIGHT, HURDLE_X, N_HURDLES, hurdle_geom_ids
+from sb3_mib.envs.hurdles import HURDLE_HALF_HEIGHT, HURDLE_MATERIAL, HURDLE_X, N_HURDLES, hurdle_geom_ids
 from sb3_mib.envs.perturbations import ProprioNoise, background_mask
 from sb3_mib.envs.registration import TASK_IDS
 
@@ -173,6 +173,8 @@ def test_hurdle_layout(env_id: str) -> None:
     p = env.physics
     ids = hurdle_geom_ids(p)
     assert len(ids) == N_HURDLES
+    # CoRAL's look: dm_control's grid material (checker texture), tinted by the per-episode rgba.
+    np.testing.assert_array_equal(p.model.geom_matid[ids], p.model.name2id(HURDLE_MATERIAL, "material"))
     layouts = []
     for seed in (0, 1):
         env.reset(seed=seed)
@@ -204,17 +206,87 @@ def test_plain_tasks_have_no_hurdles(env_id: str) -> None:
     env.close()
 
 
-def test_moved_hurdles_collide(walker: EgocentricEnv) -> None:
-    walker.reset(seed=0)
-    p = walker.physics
+@pytest.mark.parametrize(
+    ("env_id", "foot"), [("sb3_mib/HurdleWalkerWalk-v0", "right_foot"), ("sb3_mib/HurdleCheetahRun-v0", "bfoot")]
+)
+def test_moved_hurdles_collide(env_id: str, foot: str) -> None:
+    env = gym.make(env_id, image_size=16, **FAST)
+    env.reset(seed=0)
+    p = env.unwrapped.physics
     ids = hurdle_geom_ids(p)
-    foot = p.model.name2id("right_foot", "geom")
     m = p.model
-    m.body_pos[m.geom_bodyid[ids[50]]] = p.data.geom_xpos[foot]  # move a hurdle into the foot
+    m.body_pos[m.geom_bodyid[ids[50]]] = p.data.geom_xpos[m.name2id(foot, "geom")]  # move a hurdle into the foot
     p.forward()
-    pairs = {(c.geom1, c.geom2) for c in p.data.contact[: p.data.ncon]}
-    assert any(ids[50] in pair for pair in pairs)
-    walker.reset(seed=0)
+    contacts = [c for c in p.data.contact[: p.data.ncon] if ids[50] in (c.geom1, c.geom2)]
+    # Detected and passed on to the solver as a constraint: a massless static body is as solid as the world.
+    assert contacts and all(c.efc_address >= 0 for c in contacts)
+    env.close()
+
+
+@pytest.mark.parametrize("env_id", HURDLE_IDS)
+def test_hurdles_leave_the_robot_mass_alone(env_id: str) -> None:
+    from dm_control.mujoco import Physics
+    from dm_control.suite import cheetah as dmc_cheetah
+    from dm_control.suite import walker as dmc_walker
+
+    env = gym.make(env_id, image_size=16, **FAST)
+    m = env.unwrapped.physics.model
+    domain = env.unwrapped.task_spec.domain
+    ref = Physics.from_xml_string(*{"walker": dmc_walker, "cheetah": dmc_cheetah}[domain].get_model_and_assets()).model
+    n = ref.nbody  # the robot's bodies (and the world) come first, the hurdle bodies after them
+    for i in range(n):
+        assert m.id2name(i, "body") == ref.id2name(i, "body")
+        # The cheetah's settotalmass="14" is shared among the robot's bodies only, as in dm_control.
+        for field in ("body_mass", "body_inertia", "body_ipos", "body_iquat"):
+            np.testing.assert_allclose(getattr(m, field)[i], getattr(ref, field)[i], rtol=1e-12, atol=1e-15, err_msg=field)
+    expected_total = 14.0 if domain == "cheetah" else ref.body_mass.sum()
+    assert m.body_mass[:n].sum() == pytest.approx(expected_total, rel=1e-12)
+    hurdle_bodies = m.geom_bodyid[hurdle_geom_ids(env.unwrapped.physics)]
+    np.testing.assert_array_equal(np.sort(hurdle_bodies), np.arange(n, m.nbody))  # one body per hurdle, nothing else
+    # Static (no joints, welded to the world) and massless.
+    assert np.all(m.body_jntnum[hurdle_bodies] == 0) and np.all(m.body_dofnum[hurdle_bodies] == 0)
+    assert np.all(m.body_weldid[hurdle_bodies] == 0)
+    assert np.all(m.body_mass[hurdle_bodies] == 0) and np.all(m.body_inertia[hurdle_bodies] == 0)
+    env.close()
+
+
+def test_hurdle_look_is_tinted_grid() -> None:
+    env = gym.make("sb3_mib/HurdleCheetahRun-v0", image_size=32, **FAST).unwrapped
+    env.reset(seed=0)
+    p = env.physics
+    p.named.data.qpos["rooty"] = 0.0
+    ids = hurdle_geom_ids(p)
+    p.model.body_pos[p.model.geom_bodyid[ids[0]], 0] = p.named.data.xpos["torso", "x"] + 1.2  # in view
+    p.forward()
+    seg = env.render_egocentric(segmentation=True)
+    mask = (seg[..., 0] == ids[0]) & (seg[..., 1] == 5)  # mjOBJ_GEOM
+    assert mask.sum() > 20
+    grid = env.render_egocentric()[mask].mean(axis=0)
+    p.model.geom_matid[ids[0]] = -1
+    plain = env.render_egocentric()[mask].mean(axis=0)
+    # MuJoCo multiplies the texture (checker of (.1, .2, .3) and (.2, .3, .4)) by the geom's autumn rgba
+    # (which replaces the material's white): a dark red-brown; the bare rgba would be bright orange.
+    assert 10 < grid[0] < 90 and grid[2] < 15, grid
+    assert plain[0] > 200, plain
+    env.close()
+
+
+def test_ant_corridor_walls_are_opaque_ordinary_geoms() -> None:
+    from sb3_mib.envs.ant import wall_geoms
+
+    env = gym.make("sb3_mib/AntEmpty-v0", image_size=32, **FAST).unwrapped
+    env.reset(seed=0)
+    p = env.physics
+    walls = p.bind(wall_geoms(env._env.task.root_entity)).element_id
+    assert len(set(walls.tolist())) == 4
+    # CoRAL's corridor: red, alpha 1, geom group 0 (dm_control's: alpha 0.5 in group 3, hidden by default).
+    np.testing.assert_array_equal(p.model.geom_rgba[walls], np.tile([1.0, 0.0, 0.0, 1.0], (4, 1)))
+    np.testing.assert_array_equal(p.model.geom_group[walls], 0)
+    assert not env.camera.option.geomgroup[3], "no extra geom group is switched on"
+    seg = env.render_egocentric(segmentation=True)
+    in_view = np.isin(seg[..., 0], walls) & (seg[..., 1] == 5)  # mjOBJ_GEOM
+    assert in_view.mean() > 0.2, "the default scene option draws the walls"
+    env.close()
 
 
 # --- egocentric camera -------------------------------------------------------------------------------------------------
@@ -235,11 +307,14 @@ def test_camera_rides_on_the_robot_and_looks_ahead_down(env_id: str) -> None:
     assert forward[2] < -0.4 if env.task_spec.domain != "ant" else abs(forward[2]) < 0.1, forward
     before_pos, before_img = p.data.cam_xpos[cam].copy(), env.render_egocentric()
     if env.task_spec.domain == "ant":
-        p.data.qpos[0] += 1.0  # the free joint's x
+        # Sideways: 1 m ahead, the corridor of plain opaque walls looks the same at 32 px.
+        p.data.qpos[1] += 1.0  # the free joint's y
+        shift = [0.0, 1.0, 0.0]
     else:
         p.named.data.qpos["rootx"] += 1.0
+        shift = [1.0, 0.0, 0.0]
     p.forward()
-    np.testing.assert_allclose(p.data.cam_xpos[cam] - before_pos, [1.0, 0.0, 0.0], atol=1e-9)
+    np.testing.assert_allclose(p.data.cam_xpos[cam] - before_pos, shift, atol=1e-9)
     assert not np.array_equal(env.render_egocentric(), before_img)
     env.close()
 

@@ -1,7 +1,8 @@
 """The Ant task: dm_control.locomotion's ``Ant`` running through an empty corridor.
 
-``EmptyCorridor`` (width 4 m, length 80 m) with its red side walls made visible (dm_control puts
-them in geom group 3, which MuJoCo does not draw by default), and ``RunThroughCorridor`` with target
+``EmptyCorridor`` (width 4 m, length 80 m) with its four red wall planes drawn as CoRAL's modified
+corridor draws them: opaque (alpha 1) ordinary geoms of group 0 (dm_control makes them alpha 0.5 in
+geom group 3, which MuJoCo does not draw by default), and ``RunThroughCorridor`` with target
 velocity 3.0 m/s and neither contact nor height termination; control dt 0.025 s, physics dt 0.005 s,
 999 control steps per episode. Only the observables that make up the proprioception are enabled:
 in particular the walker's camera observable, which the task enables, is switched off because the
@@ -9,6 +10,8 @@ Gymnasium env renders the ``walker/egocentric`` camera itself (once per agent st
 """
 
 from __future__ import annotations
+
+from typing import Any
 
 from sb3_mib.envs.rendering import ensure_gl_backend
 
@@ -29,7 +32,19 @@ TARGET_VELOCITY = 3.0
 PROPRIO_OBSERVABLES = ("joints_pos", "joints_vel", "sensors_gyro", "sensors_velocimeter", "sensors_touch")
 EGOCENTRIC_CAMERA = "walker/egocentric"
 THIRD_PERSON_CAMERA = "walker/sideon"
-SIDE_WALL_GEOM_GROUP = 3
+WALL_GEOM_GROUP = 0  # CoRAL's walls: ordinary geoms, drawn by default
+
+
+def wall_geoms(arena: corridor_arenas.EmptyCorridor) -> list[Any]:
+    """Return the corridor's four wall planes (left, right, near and far end): its planes but the ground.
+
+    :param arena: the corridor.
+    :return: their MJCF elements.
+    """
+    ground = set(arena.ground_geoms)
+    walls = [g for g in arena.mjcf_model.worldbody.find_all("geom") if g.type == "plane" and g not in ground]
+    assert len(walls) == 4, f"expected 4 wall planes in dm_control's EmptyCorridor, found {len(walls)}"
+    return walls
 
 
 def make_ant() -> composer.Environment:
@@ -41,6 +56,9 @@ def make_ant() -> composer.Environment:
     arena = corridor_arenas.EmptyCorridor(
         corridor_width=CORRIDOR_WIDTH, corridor_length=CORRIDOR_LENGTH, visible_side_planes=True
     )
+    for wall in wall_geoms(arena):  # CoRAL's modified corridor: opaque walls that every camera draws
+        wall.rgba = (*wall.rgba[:3], 1.0)
+        wall.group = WALL_GEOM_GROUP
     task = corridor_tasks.RunThroughCorridor(
         walker=walker,
         arena=arena,

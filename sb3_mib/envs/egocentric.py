@@ -55,7 +55,7 @@ class TaskSpec:
     :param camera: name of the egocentric camera.
     :param third_person_camera: camera used by ``render()`` (videos).
     :param floor_geoms: returns the geom ids of the floor (background for video compositing), given the dm_env.
-    :param geom_groups_on: extra geom groups to draw (the Ant corridor's side walls are group 3).
+    :param geom_groups_on: extra geom groups to draw (none of the tasks needs one: the Ant's walls are group 0).
     """
 
     domain: str
@@ -137,7 +137,6 @@ TASKS: dict[str, TaskSpec] = {
         "walker/egocentric",
         "walker/sideon",
         _ant_floor,
-        geom_groups_on=(3,),
     ),
 }
 

@@ -2,11 +2,15 @@
 
 The models are dm_control's own ``walker.xml`` / ``cheetah.xml`` with three edits made on the XML tree
 (no copied XML files): an ``egocentric`` camera on the torso, 100 box geoms ``hurdle_00``..``hurdle_99``
-in the world body, and (cheetah) a floor long enough for 200 m. Hurdles follow CoRAL (Becker et al.):
-half-sizes (0.1, 0.8, h) with h ~ U(0.075, 0.15), x ~ U(2, 200) drawn independently, resting on the
-floor (z = h), colour ``autumn(t) = (1, t, 0, 1)`` with t ~ U(0, 1). A new layout is drawn at every
-episode start from the task's ``RandomState`` (which Shimmy reseeds on ``reset(seed=...)``) and written
-into ``physics.model`` (no recompilation). The rewards are the unchanged DMC rewards.
+(each in a static body of its own, appended after the robot's bodies), and (cheetah) a floor long enough
+for 200 m. The hurdles are massless, so the robot's masses and inertias are dm_control's (the cheetah's
+``settotalmass`` counts only its own bodies, as with CoRAL's world-body hurdles). Hurdles follow CoRAL
+(Becker et al.): half-sizes (0.1, 0.8, h) with h ~ U(0.075, 0.15), x ~ U(2, 200) drawn independently,
+resting on the floor (z = h), dm_control's ``grid`` material with colour ``autumn(t) = (1, t, 0, 1)``,
+t ~ U(0, 1) (MuJoCo draws the material's checker texture multiplied by the geom's rgba: dark red-brown).
+A new layout is drawn at every episode start from the task's ``RandomState`` (which Shimmy reseeds on
+``reset(seed=...)``) and written into ``physics.model`` (no recompilation). The rewards are the unchanged
+DMC rewards.
 """
 
 from __future__ import annotations
@@ -30,6 +34,7 @@ HURDLE_HALF_HEIGHT = (0.075, 0.15)
 HURDLE_X = (2.0, 200.0)
 HURDLE_NAMES = tuple(f"hurdle_{i:02d}" for i in range(N_HURDLES))
 EGOCENTRIC_CAMERA = "egocentric"
+HURDLE_MATERIAL = "grid"  # from dm_control's common/materials.xml, which walker.xml and cheetah.xml include
 
 # Camera poses from the SPEC (CoRAL's XMLs); MuJoCo's default compiler settings apply in both models:
 # angles in degrees, eulerseq "xyz" (intrinsic). Both look forward along +x and 30 degrees down.
@@ -47,7 +52,7 @@ def build_model_xml(domain: str, hurdles: bool) -> tuple[str, dict[str, Any]]:
     """Return dm_control's ``domain`` XML with the egocentric camera (and hurdles) added, and its assets.
 
     :param domain: ``"walker"`` or ``"cheetah"``.
-    :param hurdles: add the 100 hurdle geoms (placed for real at every episode start).
+    :param hurdles: add the 100 hurdles (placed for real at every episode start).
     :return: the XML string and the assets dict that ``Physics.from_xml_string`` takes.
     """
     module = {"walker": walker, "cheetah": cheetah}[domain]
@@ -89,9 +94,14 @@ def build_model_xml(domain: str, hurdles: bool) -> tuple[str, dict[str, Any]]:
                     "name": name,
                     "type": "box",
                     "size": f"{HURDLE_HALF_X} {HURDLE_HALF_Y} {h}",
+                    # CoRAL's look: dm_control's checker texture tinted by the hurdle's colour.
+                    "material": HURDLE_MATERIAL,
                     "rgba": "1 0.5 0 1",
                     "contype": "1",
                     "conaffinity": "1",
+                    # Massless: the cheetah's settotalmass="14" would otherwise share its 14 kg with the
+                    # hurdle bodies (CoRAL's world geoms count for nothing); static bodies may weigh 0.
+                    "mass": "0",
                 },
             )
     return ET.tostring(root, encoding="unicode"), assets
