@@ -8,6 +8,15 @@ Writes into ``--out`` (default ``benchmarks/results/learning_<profile>/``): ``pe
 (every evaluation's episode returns, the spec, the wall time), ``table.md`` (the paper's table of final returns,
 mean ± s.e. across seeds, beside a random policy's; then the IQM with a 95% stratified-bootstrap CI), one
 ``curves_<task>.png`` per task (mean and 95% band across seeds, x in ENVIRONMENT steps) and ``summary.json``.
+
+Every finished run is then evaluated zero-shot on its final model (kept as ``per_run/.../seed_<s>.zip``): 10
+episodes per condition, deterministic actions, the same episode seeds for every run, under proprio white noise at
+``--noise-stds`` (0.05, 0.1, 0.2, 0.4; the paper gives none) and natural backgrounds from the test split of
+``--video-dir`` (default: the offline procedural source). That gives ``robustness.md`` / ``.json`` (the paper's
+Table 2: white noise at ``--table-noise-std``, 0.1, and natural backgrounds, with each one's relative return,
+perturbed over clean), ``ablation.md`` / ``.json`` when the grid holds MIB's ablations (Table 3: without and with
+noise) and one ``robustness_<task>.png`` per task (return and relative return against the noise level).
+A run already written without these results is evaluated from its saved model, not retrained.
 Runs already in ``per_run/`` are skipped and a run in flight resumes from its checkpoint in ``checkpoints/`` (saved
 after every evaluation), so an interrupted grid is resumed by running the same command again.
 
@@ -43,8 +52,21 @@ from pathlib import Path
 from typing import Any
 
 from sb3_mib.baselines.registry import CONTENDERS
-from sb3_mib.evaluate import env_folder_name, parse_key_values
-from sb3_mib.grid import RunSpec, final_scores, iqm_table, paper_table, plot_curves, random_policy_returns, run_grid
+from sb3_mib.evaluate import CLEAN, NATURAL_BACKGROUNDS, env_folder_name, parse_key_values
+from sb3_mib.grid import (
+    RunSpec,
+    ZeroShot,
+    condition_label,
+    final_scores,
+    iqm_table,
+    paper_table,
+    plot_curves,
+    plot_robustness,
+    random_policy_returns,
+    robustness_summary,
+    robustness_table,
+    run_grid,
+)
 
 HURDLE_TASKS = (
     "sb3_mib/HurdleWalkerWalk-v0",
@@ -56,6 +78,7 @@ HURDLE_TASKS = (
 PAPER_METHODS = (
     "mib", "mib_non_kl", "mib_non_loss", "mib_non_img", "mib_non_prop", "db_sac", "mummi_sac", "drq_sac", "vanilla_sac",
 )  # fmt: skip
+ABLATIONS = ("mib_non_kl", "mib_non_loss", "mib_non_img", "mib_non_prop")
 
 
 @dataclasses.dataclass
@@ -76,6 +99,8 @@ class Profile:
     """Per-task constructor arguments (the paper's batch sizes)."""
     gpus_per_run: float = 0.0
     """GPUs each run reserves on Ray (Ray hides the GPUs from a run that reserves none)."""
+    zero_shot: ZeroShot = dataclasses.field(default_factory=ZeroShot)
+    """The zero-shot evaluation of every finished run (the paper's robustness tests)."""
 
 
 def small_widths(method: str, hidden: int = 256) -> dict[str, Any]:
@@ -230,7 +255,65 @@ def build_parser() -> argparse.ArgumentParser:
         help="per-run checkpoints after every evaluation, for resuming (default: on, off with --ray-address)",
     )
     parser.add_argument("--progress", action="store_true", help="SB3's progress bar for in-process runs")
+    zero_shot = parser.add_argument_group("zero-shot evaluation of every finished run (the paper's Tables 2 and 3)")
+    zero_shot.add_argument("--zero-shot", action=argparse.BooleanOptionalAction, default=True, help="on by default")
+    zero_shot.add_argument("--noise-stds", nargs="+", type=float, help="proprio white-noise levels (0.05 0.1 0.2 0.4)")
+    zero_shot.add_argument("--table-noise-std", type=float, help="the level the tables report, one of --noise-stds (0.1)")
+    zero_shot.add_argument("--video-dir", help="natural backgrounds: a folder of videos, its test split (offline source)")
+    zero_shot.add_argument("--zero-shot-episodes", type=int, help="episodes per condition (10)")
     return parser
+
+
+def zero_shot_settings(profile: Profile, args: argparse.Namespace) -> ZeroShot | None:
+    """The profile's zero-shot evaluation with the command line's changes, or None (``--no-zero-shot``)."""
+    if not args.zero_shot:
+        return None
+    changes: dict[str, Any] = {}
+    if args.noise_stds is not None:
+        changes["noise_stds"] = tuple(args.noise_stds)
+        if args.table_noise_std is None and profile.zero_shot.table_std not in changes["noise_stds"]:
+            changes["table_std"] = changes["noise_stds"][len(changes["noise_stds"]) // 2]
+    if args.table_noise_std is not None:
+        changes["table_std"] = args.table_noise_std
+    if args.video_dir is not None:
+        changes["background"] = str(Path(args.video_dir).expanduser().resolve())
+    if args.zero_shot_episodes is not None:
+        changes["episodes"] = args.zero_shot_episodes
+    return dataclasses.replace(profile.zero_shot, **changes)
+
+
+def robustness_reports(
+    out: Path, results: Sequence[dict[str, Any]], methods: Sequence[str], zero_shot: ZeroShot, profile: str, command: str
+) -> dict[str, Any]:
+    """Write robustness.md/.json (Table 2), ablation.md/.json (Table 3, when the grid holds ablations) and the
+    robustness curves; return what summary.json records of them."""
+    background = "the offline procedural source" if zero_shot.background == "noise" else f"videos of {zero_shot.background}"
+    about = (
+        f"Produced by `{command}`. Every run's final model, evaluated zero-shot (it never trained on a perturbation): "
+        f"{zero_shot.episodes} episodes per condition, deterministic actions, the same episode seeds (eval env seed "
+        f"{zero_shot.seed}) for every method and seed. Natural backgrounds: the test split of {background}. Cells are "
+        "mean ± standard error across seeds of each seed's mean return; *relative* is each seed's perturbed score "
+        "over its clean score, mean ± s.e. across seeds (what a perturbation costs, whatever the clean return)."
+    )
+    table2 = [CLEAN, zero_shot.table_condition, NATURAL_BACKGROUNDS]
+    written: dict[str, Any] = {}
+    reports = {"robustness": (f"Zero-shot robustness (the paper's Table 2), profile `{profile}`", list(methods), table2)}
+    ablations = [m for m in ABLATIONS if m in methods]
+    if "mib" in methods and ablations:
+        title = f"MIB's ablations with and without noise (the paper's Table 3), profile `{profile}`"
+        reports["ablation"] = (title, ["mib", *ablations], [CLEAN, zero_shot.table_condition])
+    for name, (title, columns, conditions) in reports.items():
+        summary = robustness_summary(results, columns, conditions)
+        table = robustness_table(summary, conditions)
+        noise = condition_label(zero_shot.table_condition)
+        (out / f"{name}.md").write_text(f"# {title}\n\n{about} Noise column: {noise}.\n\n{table}\n")
+        (out / f"{name}.json").write_text(json.dumps({"zero_shot": zero_shot.key(), "summary": summary}, indent=1))
+        written[name] = summary
+    plots = plot_robustness(results, methods, out, zero_shot, profile)
+    (out / "robustness.md").write_text(
+        (out / "robustness.md").read_text() + "\n" + "".join(f"![robustness]({path.name})\n" for path in plots)
+    )
+    return written
 
 
 def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
@@ -251,10 +334,11 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
     if gpus_per_run is None:
         gpus_per_run = 0.0 if args.device == "cpu" else profile.gpus_per_run
     out = args.out or Path(__file__).parent / "results" / f"learning_{args.profile}"
+    zero_shot = zero_shot_settings(profile, args)
     results = run_grid(
         specs, out, args.ray_address, args.ray_local, args.cpus_per_run,
         gpus_per_run, args.overwrite, args.progress,
-        checkpoints=args.checkpoints,
+        checkpoints=args.checkpoints, zero_shot=zero_shot,
     )  # fmt: skip
     random_returns = {task: random_reference(out, spec) for task, spec in {s.task: s for s in specs}.items()}
 
@@ -288,6 +372,11 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
         f"{table}\n\nIQM of the final returns, with a 95% stratified-bootstrap confidence interval{few_seeds}:\n\n"
         f"{iqm}\n\n" + "".join(f"![learning curves]({path.name})\n" for path in curves)
     )
+    robustness = robustness_reports(out, results, methods, zero_shot, args.profile, command) if zero_shot else {}
+    if robustness:
+        report += "\nZero-shot robustness: [robustness.md](robustness.md)" + (
+            ", MIB's ablations: [ablation.md](ablation.md)\n" if "ablation" in robustness else "\n"
+        )
     (out / "table.md").write_text(report)
     summary = {
         "profile": args.profile,
@@ -297,6 +386,7 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
         "final_returns": {str(RunSpec(**r["spec"]).relative_path): sum(r["returns"][-1]) / len(r["returns"][-1])
                           for r in results},
         "random_policy_returns": random_returns,
+        "zero_shot": zero_shot.key() if zero_shot else None,
     }  # fmt: skip
     (out / "summary.json").write_text(json.dumps(summary, indent=1))
     print(report)

@@ -14,11 +14,17 @@ model, the replay buffer and the evaluations, saved after every evaluation), so 
 the steps since the last evaluation.
 On Ray each run is one task, and the result travels back to the driver, which writes every file, so a
 cluster needs no shared file system (checkpoints, off by default there, do need one).
+
+Every finished run is also evaluated zero-shot (:class:`ZeroShot`, the paper's robustness tests) on its final
+model, which is kept beside its result (``seed_<s>.zip``): a grid that asks for zero-shot results a run lacks
+evaluates that run's saved model, without retraining it. :func:`robustness_summary`, :func:`robustness_table` and
+:func:`plot_robustness` give the paper's Tables 2 and 3 and the return against the noise level.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import io
 import json
 import logging
 import math
@@ -34,7 +40,17 @@ import numpy as np
 import torch as th
 from stable_baselines3.common.callbacks import BaseCallback, EvalCallback
 
-from sb3_mib.evaluate import _fmt, env_folder_name, interquartile_mean, stratified_bootstrap_ci
+from sb3_mib.evaluate import (
+    CLEAN,
+    Condition,
+    _fmt,
+    env_folder_name,
+    evaluate_model,
+    interquartile_mean,
+    make_conditions,
+    noise_condition_name,
+    stratified_bootstrap_ci,
+)
 
 
 @dataclasses.dataclass
@@ -103,6 +119,76 @@ class RunSpec:
                 f"{self.method} on {self.task}: the result file records the spec as JSON, and {error}; pass classes "
                 "by name (e.g. activation_fn as a string resolved in the env or policy) or leave them at their defaults"
             ) from error
+
+
+@dataclasses.dataclass
+class ZeroShot:
+    """The zero-shot evaluation of a finished run (SPEC section 2; the paper's Tables 2 and 3).
+
+    The final model, deterministic actions, ``episodes`` episodes under each condition: clean, proprio white noise
+    at each of ``noise_stds``, natural backgrounds. The eval env is seeded with ``seed`` for every run, so every
+    method and seed meets the same episodes (hurdle layouts, noise draws, background videos).
+
+    :param noise_stds: the white-noise sweep, standard deviations in the proprioception's units (the paper gives none)
+    :param table_std: the level the tables report; one of ``noise_stds``
+    :param background: a folder of videos (its test split is used) or ``"noise"``, the offline procedural source
+    :param episodes: episodes per condition (the paper: 10)
+    :param seed: the eval env's seed
+    """
+
+    noise_stds: tuple[float, ...] = (0.05, 0.1, 0.2, 0.4)
+    table_std: float = 0.1
+    background: str = "noise"
+    episodes: int = 10
+    seed: int = 20_000
+
+    def check(self) -> None:
+        """Raise now for what would fail only after training.
+
+        :raises ValueError: for a ``table_std`` outside the sweep, a bad std or no episodes
+        :raises FileNotFoundError: for a video folder that does not exist
+        """
+        if self.episodes <= 0:
+            raise ValueError(f"zero-shot episodes must be positive, got {self.episodes}")
+        if self.table_std not in self.noise_stds:
+            raise ValueError(f"the tables' noise level {self.table_std} must be one of the sweep {self.noise_stds}")
+        self.conditions()
+
+    def conditions(self) -> list[Condition]:
+        """Clean, white noise at each level, natural backgrounds (:func:`sb3_mib.evaluate.make_conditions`)."""
+        return make_conditions(self.noise_stds, self.background)
+
+    def key(self) -> dict[str, Any]:
+        """What makes two zero-shot evaluations the same, as JSON reads it back."""
+        return json.loads(json.dumps(dataclasses.asdict(self)))
+
+    @property
+    def table_condition(self) -> str:
+        """The name of the white-noise condition the tables report."""
+        return noise_condition_name(self.table_std)
+
+
+def zero_shot_returns(model: Any, spec: RunSpec, zero_shot: ZeroShot) -> dict[str, Any]:
+    """Evaluate ``model`` (the run's final model) under every zero-shot condition.
+
+    :return: ``key`` (:meth:`ZeroShot.key`), ``returns`` (condition -> the episodes' returns) and ``seconds``
+    """
+    start = time.perf_counter()
+    returns = {}
+    for condition in zero_shot.conditions():
+        env_kwargs = {**spec.env_kwargs, **condition.env_kwargs}
+        returns[condition.name] = evaluate_model(model, spec.task, env_kwargs, zero_shot.episodes, zero_shot.seed)[0]
+    return {"key": zero_shot.key(), "returns": returns, "seconds": time.perf_counter() - start}
+
+
+def load_final_model(spec: RunSpec, path: Path) -> Any:
+    """Load a run's saved final model for evaluation (no env, no replay buffer)."""
+    from sb3_mib.baselines.registry import contender_kwargs
+
+    algorithm, _ = contender_kwargs(spec.method)
+    # The schedules are not needed to act, and a pickled lambda may not load in another Python.
+    custom_objects = {"learning_rate": 0.0, "lr_schedule": lambda _: 0.0}
+    return algorithm.load(path, device=spec.device, custom_objects=custom_objects)  # type: ignore[attr-defined]
 
 
 class EvalFromStart(EvalCallback):
@@ -221,7 +307,12 @@ def _make_env(spec: RunSpec) -> Any:
 
 
 def run_one(
-    spec: RunSpec, progress_bar: bool = False, checkpoint_dir: str | Path | None = None, keep_checkpoint: bool = False
+    spec: RunSpec,
+    progress_bar: bool = False,
+    checkpoint_dir: str | Path | None = None,
+    keep_checkpoint: bool = False,
+    zero_shot: ZeroShot | None = None,
+    return_model: bool = False,
 ) -> dict[str, Any]:
     """Train and evaluate one run.
 
@@ -231,6 +322,9 @@ def run_one(
         the checkpoint found there
     :param keep_checkpoint: leave the checkpoint when the run finishes (:func:`run_grid` removes it only once the
         result is written); by default it is removed
+    :param zero_shot: also evaluate the final model zero-shot (result key ``zero_shot``, :func:`zero_shot_returns`)
+    :param return_model: add the final model's zip file as bytes (result key ``model_zip``), so that a Ray worker
+        sends it to the driver with the result
     :return: ``spec``, ``env_steps`` (the evaluation points), ``returns`` (``eval_episodes`` returns per point),
         ``train_seconds`` (wall time of ``learn``, evaluations included, summed over resumed segments),
         ``agent_steps``, ``resumed_from`` (agent steps; 0 for a run trained in one go), ``started`` (Unix time
@@ -285,9 +379,17 @@ def run_one(
         seconds = time.perf_counter() - start
     model.env.close()  # type: ignore[union-attr]
     eval_env.close()
+    extra: dict[str, Any] = {}
+    if zero_shot is not None:
+        extra["zero_shot"] = zero_shot_returns(model, spec, zero_shot)
+    if return_model:
+        buffer = io.BytesIO()
+        model.save(buffer)
+        extra["model_zip"] = buffer.getvalue()
     if folder is not None and not keep_checkpoint:
         shutil.rmtree(folder, ignore_errors=True)
     return {
+        **extra,
         "spec": spec.to_dict(),
         "env_steps": [int(t) * repeat for t in evaluations.evaluations_timesteps],
         "returns": [[float(r) for r in episode_returns] for episode_returns in evaluations.evaluations_results],
@@ -346,8 +448,10 @@ def _ray_runner(
         )
     remote_run = ray.remote(num_cpus=cpus_per_run, num_gpus=gpus_per_run)(run_one)
 
-    def results(specs: list[RunSpec], checkpoint_dir: Callable[[RunSpec], str | None]) -> Iterable[dict[str, Any]]:
-        pending = [remote_run.remote(spec, False, checkpoint_dir(spec), True) for spec in specs]
+    def results(
+        specs: list[RunSpec], checkpoint_dir: Callable[[RunSpec], str | None], zero_shot: ZeroShot | None
+    ) -> Iterable[dict[str, Any]]:
+        pending = [remote_run.remote(spec, False, checkpoint_dir(spec), True, zero_shot, True) for spec in specs]
         while pending:
             done, pending = ray.wait(pending, num_returns=1)
             yield ray.get(done[0])  # a failed run raises here with its traceback
@@ -365,9 +469,13 @@ def run_grid(
     overwrite: bool = False,
     progress_bar: bool = False,
     checkpoints: bool | None = None,
+    zero_shot: ZeroShot | None = None,
     log: Callable[[str], None] = print,
 ) -> list[dict[str, Any]]:
     """Run every spec not yet written under ``folder`` and return all results (old and new).
+
+    Each run's final model is written beside its result (``seed_<s>.zip``, before the result, so that a result
+    always has its model).
 
     :param specs: the grid
     :param folder: the grid's folder; each run goes to ``folder / spec.relative_path``
@@ -382,9 +490,13 @@ def run_grid(
     :param checkpoints: checkpoint each run after every evaluation under ``folder / "checkpoints"`` and resume an
         interrupted run from there. Default: on, except on a cluster (``ray_address``), where a worker writes to
         the driver's path and resuming needs a file system that every node shares
+    :param zero_shot: evaluate every run zero-shot after training. A written run whose zero-shot results are
+        missing or were made with other settings is evaluated from its saved final model (in this process), not
+        retrained
     :param log: where progress lines go
     :raises ValueError: when a written result was made by a different spec (change ``folder`` or pass ``overwrite``),
-        for a spec :meth:`RunSpec.check` refuses, or for both ``ray_address`` and ``ray_local``
+        for a spec :meth:`RunSpec.check` refuses, for both ``ray_address`` and ``ray_local``, or when a written run
+        needs a zero-shot evaluation but has no saved model (rerun it with ``overwrite``)
     """
     if ray_address is not None and ray_local is not None:
         raise ValueError("give either ray_address (an existing cluster) or ray_local (a local Ray with N CPUs), not both")
@@ -394,6 +506,8 @@ def run_grid(
         raise ValueError("the grid holds the same (method, task, seed) twice")
     for spec in specs:
         spec.check()  # before any run starts, not after the first one ends
+    if zero_shot is not None:
+        zero_shot.check()
     if checkpoints is None:
         checkpoints = ray_address is None
 
@@ -403,20 +517,33 @@ def run_grid(
     def checkpoint_dir(spec: RunSpec) -> str | None:
         return str(checkpoint_path(spec)) if checkpoints else None
 
-    todo = []
+    def model_path(spec: RunSpec) -> Path:
+        return folder / spec.relative_path.with_suffix(".zip")
+
+    todo, to_evaluate = [], []
     for spec in specs:  # every conflict is settled here, before any run starts
         path = folder / spec.relative_path
         if path.is_file():
-            written = RunSpec(**json.loads(path.read_text())["spec"]).identity()
+            written_result = json.loads(path.read_text())
+            written = RunSpec(**written_result["spec"]).identity()
             if not overwrite:
                 if written != spec.identity():
                     raise ValueError(
                         f"{path} was made by a different spec ({written}); use another folder, or overwrite=True "
                         "(--overwrite) to rerun it"
                     )
+                if zero_shot is not None and written_result.get("zero_shot", {}).get("key") != zero_shot.key():
+                    if not model_path(spec).is_file():
+                        raise ValueError(
+                            f"{path} has no zero-shot results for these settings and no saved final model "
+                            f"({model_path(spec).name}) to evaluate: rerun it with overwrite=True (--overwrite), or "
+                            "leave the zero-shot evaluation out (--no-zero-shot)"
+                        )
+                    to_evaluate.append(spec)
                 continue
-            # Rerun: the old result and checkpoint go now, so an interrupted rerun resumes from its own checkpoint.
+            # Rerun: the old result, model and checkpoint go now, so an interrupted rerun resumes from its own checkpoint.
             path.unlink()
+            model_path(spec).unlink(missing_ok=True)
             shutil.rmtree(checkpoint_path(spec), ignore_errors=True)
         found = RunCheckpoint.latest(checkpoint_path(spec)) if checkpoints else None
         if found is not None and found[1]["spec"] != spec.identity():
@@ -430,21 +557,35 @@ def run_grid(
     log(f"{len(specs) - len(todo)} of {len(specs)} runs already done in {folder}; running {len(todo)}")
 
     if (ray_address is None and ray_local is None) or not todo:
-        results: Iterable[dict[str, Any]] = (run_one(spec, progress_bar, checkpoint_dir(spec), True) for spec in todo)
+        results: Iterable[dict[str, Any]] = (
+            run_one(spec, progress_bar, checkpoint_dir(spec), True, zero_shot, True) for spec in todo
+        )
     else:
-        results = _ray_runner(ray_address, ray_local, cpus_per_run, gpus_per_run)(todo, checkpoint_dir)
+        results = _ray_runner(ray_address, ray_local, cpus_per_run, gpus_per_run)(todo, checkpoint_dir, zero_shot)
     for result in results:
         spec = RunSpec(**result["spec"])
         path = folder / spec.relative_path
         path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = path.with_suffix(".json.tmp")
-        tmp.write_text(json.dumps(result, indent=1))
-        tmp.replace(path)  # a crash mid-write leaves no half file to be taken for a finished run
+        _write_atomically(model_path(spec), result.pop("model_zip"))  # before the result: a result has its model
+        _write_atomically(path, json.dumps(result, indent=1).encode())
         if checkpoints:
             shutil.rmtree(checkpoint_path(spec), ignore_errors=True)  # only now: the result is safe on disk
         final = float(np.mean(result["returns"][-1]))
         log(f"done {spec.relative_path.parent}/{path.name}: final return {final:.1f}, {result['train_seconds']:.0f} s")
+    for spec in to_evaluate:  # finished before zero-shot results were asked for: evaluate the saved model
+        path = folder / spec.relative_path
+        result = json.loads(path.read_text())
+        result["zero_shot"] = zero_shot_returns(load_final_model(spec, model_path(spec)), spec, zero_shot)  # type: ignore[arg-type]
+        _write_atomically(path, json.dumps(result, indent=1).encode())
+        log(f"zero-shot {spec.relative_path.parent}/{path.name} from its saved model: {result['zero_shot']['seconds']:.0f} s")
     return [json.loads((folder / spec.relative_path).read_text()) for spec in specs]
+
+
+def _write_atomically(path: Path, data: bytes) -> None:
+    """Write ``path`` whole or not at all: a crash mid-write leaves no half file to be taken for a finished one."""
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_bytes(data)
+    tmp.replace(path)
 
 
 # ---------------------------------------------------------------------------------------------------------------------
@@ -551,5 +692,153 @@ def plot_curves(
         title = f"{task.removeprefix('sb3_mib/')} ({f'{label}, ' if label else ''}{episodes} eval episodes)"
         random = (random_returns or {}).get(task)
         plot(panels, title, output, references={"random policy": float(np.mean(random))} if random else None)
+        written.append(output)
+    return written
+
+
+# ---------------------------------------------------------------------------------------------------------------------
+# Zero-shot robustness: the paper's Tables 2 (methods under white noise and natural backgrounds) and 3 (MIB's
+# ablations with and without noise), and the return against the noise level.
+
+
+def zero_shot_scores(results: Sequence[dict[str, Any]]) -> dict[str, dict[str, dict[str, list[float]]]]:
+    """task -> method -> condition -> each seed's score (its mean zero-shot return), in seed order.
+
+    Runs without zero-shot results are left out.
+    """
+    scores: dict[str, dict[str, dict[str, list[tuple[int, float]]]]] = {}
+    for result in results:
+        if "zero_shot" not in result:
+            continue
+        spec = result["spec"]
+        by_condition = scores.setdefault(spec["task"], {}).setdefault(spec["method"], {})
+        for condition, returns in result["zero_shot"]["returns"].items():
+            by_condition.setdefault(condition, []).append((spec["seed"], float(np.mean(returns))))
+    return {
+        task: {m: {c: [s for _, s in sorted(runs)] for c, runs in by_c.items()} for m, by_c in by_method.items()}
+        for task, by_method in scores.items()
+    }
+
+
+def relative_returns(perturbed: Sequence[float], clean: Sequence[float]) -> list[float]:
+    """Each seed's perturbed score over its clean score (NaN where the clean score is not positive).
+
+    Both come from the same zero-shot episodes, so the ratio isolates what the perturbation costs; it is what
+    "more robust" means when methods differ in clean return.
+    """
+    return [p / c if c > 0 else math.nan for p, c in zip(perturbed, clean, strict=True)]
+
+
+def _stats(values: Sequence[float], reps: int) -> dict[str, Any]:
+    array = np.asarray(values, dtype=np.float64)
+    if len(array) == 0 or np.isnan(array).any():
+        return {"values": [float(v) for v in array], "mean": math.nan, "se": math.nan, "iqm": math.nan, "ci": [math.nan] * 2}
+    se = float(array.std(ddof=1) / math.sqrt(len(array))) if len(array) > 1 else math.nan
+    low, high = stratified_bootstrap_ci(array, reps=reps)
+    return {
+        "values": array.tolist(),
+        "mean": float(array.mean()),
+        "se": se,
+        "iqm": interquartile_mean(array),
+        "ci": [low, high],
+    }
+
+
+def robustness_summary(
+    results: Sequence[dict[str, Any]], methods: Sequence[str], conditions: Sequence[str], reps: int = 2000
+) -> dict[str, dict[str, dict[str, dict[str, Any]]]]:
+    """task -> method -> condition -> statistics across seeds, for the reports.
+
+    Each condition has ``values`` (the seeds' scores), ``mean``, ``se``, ``iqm`` and ``ci`` (the IQM's 95%
+    stratified-bootstrap interval); each perturbed condition also has ``relative``, the same statistics of
+    :func:`relative_returns` against the clean condition.
+
+    :param conditions: condition names, :data:`sb3_mib.evaluate.CLEAN` first
+    """
+    summary: dict[str, dict[str, dict[str, dict[str, Any]]]] = {}
+    for task, by_method in zero_shot_scores(results).items():
+        for method in methods:
+            if method not in by_method:
+                continue
+            scores = by_method[method]
+            cells = summary.setdefault(task, {}).setdefault(method, {})
+            for condition in conditions:
+                cells[condition] = _stats(scores[condition], reps)
+                if condition != CLEAN:
+                    cells[condition]["relative"] = _stats(relative_returns(scores[condition], scores[CLEAN]), reps)
+    return summary
+
+
+def condition_label(condition: str) -> str:
+    """A column heading: ``clean``, ``white noise std 0.1``, ``natural backgrounds``."""
+    if condition.startswith("white_noise_"):
+        return f"white noise std {condition.removeprefix('white_noise_')}"
+    return condition.replace("_", " ")
+
+
+def _cell(stats: dict[str, Any], key: str) -> str:
+    if key == "iqm":
+        return "-" if math.isnan(stats["iqm"]) else f"{_fmt(stats['iqm'])} [{_fmt(stats['ci'][0])}, {_fmt(stats['ci'][1])}]"
+    if math.isnan(stats["mean"]):
+        return "-"
+    return _fmt(stats["mean"]) if math.isnan(stats["se"]) else f"{_fmt(stats['mean'])} ± {_fmt(stats['se'])}"
+
+
+def _ratio(stats: dict[str, Any]) -> str:
+    if math.isnan(stats["mean"]):
+        return "-"
+    return f"{stats['mean']:.2f}" if math.isnan(stats["se"]) else f"{stats['mean']:.2f} ± {stats['se']:.2f}"
+
+
+def robustness_table(summary: dict[str, dict[str, dict[str, dict[str, Any]]]], conditions: Sequence[str]) -> str:
+    """Two Markdown tables of :func:`robustness_summary`: mean ± s.e. across seeds with each perturbed condition's
+    relative return (perturbed / clean, mean ± s.e. of the seeds' ratios), then the IQMs with their 95% CIs."""
+    perturbed = [c for c in conditions if c != CLEAN]
+    header = [
+        "task",
+        "method",
+        *(condition_label(c) for c in conditions),
+        *(f"relative, {condition_label(c)}" for c in perturbed),
+    ]
+    means = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+    iqms = ["| " + " | ".join(header[: 2 + len(conditions)]) + " |", "|" + "---|" * (2 + len(conditions))]
+    for task, by_method in summary.items():
+        for method, cells in by_method.items():
+            row = [task.removeprefix("sb3_mib/"), _label(method)]
+            means.append("| " + " | ".join([*row, *(_cell(cells[c], "mean") for c in conditions),
+                                            *(_ratio(cells[c]["relative"]) for c in perturbed)]) + " |")  # fmt: skip
+            iqms.append("| " + " | ".join([*row, *(_cell(cells[c], "iqm") for c in conditions)]) + " |")
+    return (
+        "\n".join(means) + "\n\nIQM across seeds, with its 95% stratified-bootstrap confidence interval:\n\n" + "\n".join(iqms)
+    )
+
+
+def plot_robustness(
+    results: Sequence[dict[str, Any]], methods: Sequence[str], folder: str | Path, zero_shot: ZeroShot, label: str = ""
+) -> list[Path]:
+    """One PNG per task: return against the white-noise level (0 = clean) per method with 95% bands across seeds,
+    and beside it the relative return (each seed's perturbed over its clean score).
+
+    :return: the files written (``folder / f"robustness_{task}.png"``)
+    """
+    from sb3_mib.plots import plot
+
+    sigmas = np.asarray([0.0, *zero_shot.noise_stds])
+    names = [CLEAN, *(noise_condition_name(std) for std in zero_shot.noise_stds)]
+    written = []
+    for task, by_method in zero_shot_scores(results).items():
+        absolute: dict[str, list[tuple[np.ndarray, np.ndarray]]] = {}
+        relative: dict[str, list[tuple[np.ndarray, np.ndarray]]] = {}
+        for method in methods:
+            if method not in by_method:
+                continue
+            scores = np.asarray([by_method[method][name] for name in names])  # (levels, seeds)
+            absolute[_label(method)] = [(sigmas, column) for column in scores.T]
+            ratios = np.asarray([relative_returns(row, scores[0]) for row in scores])
+            relative[_label(method)] = [(sigmas, column) for column in ratios.T]
+        output = Path(folder) / f"robustness_{env_folder_name(task).removeprefix('sb3_mib-')}.png"
+        title = f"{task.removeprefix('sb3_mib/')} ({f'{label}, ' if label else ''}{zero_shot.episodes} episodes, zero-shot)"
+        panels = {"return": absolute, "relative return (perturbed / clean)": relative}
+        plot(panels, title, output, xlabel="proprio white-noise std", ylabels={"relative return (perturbed / clean)": "ratio"})
         written.append(output)
     return written

@@ -167,10 +167,14 @@ def plot(
     output: Path,
     reps: int = 1000,
     references: dict[str, float] | None = None,
+    xlabel: str = "environment steps",
+    ylabels: dict[str, str] | None = None,
 ) -> dict[str, dict[str, dict[str, Any]]]:
     """Draw one panel per key of ``panels`` (mean line and 95% band per method) and save the PNG.
 
     :param references: label -> a return drawn as a dashed horizontal line on every panel (a random policy's)
+    :param xlabel: the x axis of every panel
+    :param ylabels: panel -> its y axis (default: episode return)
 
     :return: panel -> method -> :func:`mean_and_ci` output.
     """
@@ -186,15 +190,18 @@ def plot(
             band = mean_and_ci(curves, reps=reps)
             stats.setdefault(panel, {})[label] = band
             seeds = f"{band['n_runs']} seed{'s' if band['n_runs'] > 1 else ''}"
-            (line,) = ax.plot(band["x"], band["mean"], label=f"{label} ({seeds})")
+            marker = "o" if len(band["x"]) <= 12 else None  # a few measured points (noise levels) are shown as such
+            (line,) = ax.plot(band["x"], band["mean"], marker=marker, label=f"{label} ({seeds})")
             ax.fill_between(band["x"], band["low"], band["high"], color=line.get_color(), alpha=0.25, linewidth=0)
         for name, value in (references or {}).items():
             ax.axhline(value, color="gray", linestyle="--", linewidth=1, label=name)
-        ax.set_xlabel("environment steps")
-        ax.set_ylabel("episode return")
-        ax.set_title(title if panel == "return" else f"{title}: {panel}")
+        ax.set_xlabel(xlabel)
+        ax.set_ylabel((ylabels or {}).get(panel, "episode return"))
+        ax.set_title(title if len(panels) == 1 else panel)
         ax.grid(alpha=0.3)
         ax.legend()
+    if len(panels) > 1:
+        fig.suptitle(title)
     fig.tight_layout()
     output.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(output, dpi=120)

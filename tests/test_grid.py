@@ -7,6 +7,7 @@ import importlib.util
 import json
 import math
 import os
+import shutil
 import sys
 from pathlib import Path
 
@@ -14,7 +15,20 @@ import gymnasium as gym
 import numpy as np
 import pytest
 
-from sb3_mib.grid import RunCheckpoint, RunSpec, final_scores, iqm_table, paper_table, run_grid, run_one
+from sb3_mib import grid
+from sb3_mib.grid import (
+    RunCheckpoint,
+    RunSpec,
+    ZeroShot,
+    final_scores,
+    iqm_table,
+    paper_table,
+    relative_returns,
+    robustness_summary,
+    robustness_table,
+    run_grid,
+    run_one,
+)
 
 BENCHMARK = Path(__file__).resolve().parents[1] / "benchmarks" / "learning.py"
 TASK = "sb3_mib/HurdleWalkerWalk-v0"
@@ -23,7 +37,9 @@ TINY_GRID = [
     "--methods", "mib", "vanilla_sac", "--seeds", "0", "1", "--env-steps", "40", "--eval-every", "20",
     "--eval-episodes", "2", "--env-kwargs", "image_size:32", "max_episode_steps:10",
     "--params", "batch_size:8", "learning_starts:10", "buffer_size:100", "--device", "cpu",
+    "--zero-shot-episodes", "2",
 ]  # fmt: skip
+CONDITIONS = ["clean", "white_noise_0.05", "white_noise_0.1", "white_noise_0.2", "white_noise_0.4", "natural_backgrounds"]
 
 
 def load_benchmark():
@@ -37,8 +53,15 @@ def load_benchmark():
 
 @pytest.fixture(scope="module")
 def local_grid(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    import torch as th
+
     out = tmp_path_factory.mktemp("grid")
-    load_benchmark().main(["--profile", "cpu-small", *TINY_GRID, "--out", str(out)])
+    threads = th.get_num_threads()
+    th.set_num_threads(1)  # as each run on Ray: the Ray test compares the returns, and reductions depend on threads
+    try:
+        load_benchmark().main(["--profile", "cpu-small", *TINY_GRID, "--out", str(out)])
+    finally:
+        th.set_num_threads(threads)
     return out
 
 
@@ -95,6 +118,107 @@ def test_grid_on_local_ray_matches_the_local_runs(local_grid: Path, tmp_path: Pa
         on_ray, local = json.loads(ray_file.read_text()), json.loads(local_file.read_text())
         assert on_ray["spec"] == local["spec"] and on_ray["env_steps"] == local["env_steps"]
         np.testing.assert_allclose(on_ray["returns"], local["returns"], rtol=1e-4)
+        for condition in CONDITIONS:  # the final model travelled back from the worker and was evaluated there
+            np.testing.assert_allclose(
+                on_ray["zero_shot"]["returns"][condition], local["zero_shot"]["returns"][condition], rtol=1e-4
+            )
+        assert ray_file.with_suffix(".zip").stat().st_size > 10_000
+
+
+def test_every_run_is_evaluated_zero_shot_and_reported(local_grid: Path):
+    for path in result_files(local_grid):
+        zero_shot = json.loads(path.read_text())["zero_shot"]
+        assert zero_shot["key"] == {**dataclasses.asdict(ZeroShot()), "noise_stds": [0.05, 0.1, 0.2, 0.4], "episodes": 2}
+        assert list(zero_shot["returns"]) == CONDITIONS
+        assert all(len(returns) == 2 for returns in zero_shot["returns"].values())
+        assert path.with_suffix(".zip").is_file()  # the final model, kept for later evaluations
+    lines = (local_grid / "robustness.md").read_text().splitlines()
+    header = next(line for line in lines if line.startswith("| task | method |"))
+    assert header == (
+        "| task | method | clean | white noise std 0.1 | natural backgrounds | relative, white noise std 0.1 | "
+        "relative, natural backgrounds |"
+    )
+    assert sum(line.startswith("| HurdleWalkerWalk-v0 | ") for line in lines) == 4  # 2 methods, means then IQMs
+    saved = json.loads((local_grid / "robustness.json").read_text())["summary"][TASK]
+    mib = json.loads((local_grid / "per_run/mib/sb3_mib-HurdleWalkerWalk-v0/seed_0.json").read_text())["zero_shot"]
+    assert saved["mib"]["clean"]["values"][0] == pytest.approx(np.mean(mib["returns"]["clean"]))
+    assert (local_grid / "robustness_HurdleWalkerWalk-v0.png").stat().st_size > 10_000
+    assert not (local_grid / "ablation.md").exists()  # no ablation in this grid
+    assert "[robustness.md](robustness.md)" in (local_grid / "table.md").read_text()
+
+
+def test_resumed_grids_reuse_zero_shot_results_and_evaluate_missing_ones_without_retraining(
+    local_grid: Path, tmp_path: Path, monkeypatch
+):
+    shutil.copytree(local_grid, tmp_path, dirs_exist_ok=True)
+    first = tmp_path / "per_run/mib/sb3_mib-HurdleWalkerWalk-v0/seed_0.json"
+    original = json.loads(first.read_text())
+    stripped = {key: value for key, value in original.items() if key != "zero_shot"}  # as a run of an older grid
+    first.write_text(json.dumps(stripped))
+
+    def no_training(*args, **kwargs):
+        raise AssertionError("a finished run was trained again")
+
+    evaluated = []
+    monkeypatch.setattr(grid, "run_one", no_training)
+    real_zero_shot = grid.zero_shot_returns
+    monkeypatch.setattr(grid, "zero_shot_returns", lambda *args: evaluated.append(args[1]) or real_zero_shot(*args))
+    load_benchmark().main(["--profile", "cpu-small", *TINY_GRID, "--out", str(tmp_path)])
+    assert [spec.relative_path for spec in evaluated] == [Path("per_run/mib/sb3_mib-HurdleWalkerWalk-v0/seed_0.json")]
+    restored = json.loads(first.read_text())["zero_shot"]
+    for condition in CONDITIONS:  # the saved model, evaluated again on the same episodes, acts as it did
+        np.testing.assert_allclose(restored["returns"][condition], original["zero_shot"]["returns"][condition], rtol=1e-4)
+
+    # Other zero-shot settings: every run is evaluated again from its model; a run without one is refused.
+    load_benchmark().main(["--profile", "cpu-small", *TINY_GRID, "--noise-stds", "0.3", "--out", str(tmp_path)])
+    assert len(evaluated) == 5
+    assert list(json.loads(first.read_text())["zero_shot"]["returns"]) == ["clean", "white_noise_0.3", "natural_backgrounds"]
+    first.with_suffix(".zip").unlink()
+    with pytest.raises(ValueError, match="no saved final model"):
+        load_benchmark().main(["--profile", "cpu-small", *TINY_GRID, "--out", str(tmp_path)])
+
+
+def zero_shot_result(method: str, seed: int, scores: dict[str, float]) -> dict:
+    result = fake_result(method, TASK, seed, [scores["clean"]] * 2)
+    result["zero_shot"] = {
+        "key": {},
+        "returns": {condition: [score - 1.0, score + 1.0] for condition, score in scores.items()},
+    }
+    return result
+
+
+def test_robustness_tables_and_relative_returns_by_hand(tmp_path: Path):
+    noise, backgrounds = "white_noise_0.1", "natural_backgrounds"
+    results = [
+        zero_shot_result("mib", 0, {"clean": 100.0, noise: 80.0, backgrounds: 50.0}),
+        zero_shot_result("mib", 1, {"clean": 200.0, noise: 120.0, backgrounds: 200.0}),
+        zero_shot_result("vanilla_sac", 0, {"clean": 50.0, noise: 45.0, backgrounds: 0.0}),
+    ]
+    assert relative_returns([80.0, 120.0], [100.0, 200.0]) == [0.8, 0.6]
+    assert math.isnan(relative_returns([1.0], [0.0])[0])  # no ratio of a run that scores nothing clean
+    conditions = ["clean", noise, backgrounds]
+    summary = robustness_summary(results, ["mib", "vanilla_sac", "drq_sac"], conditions, reps=200)
+    mib = summary[TASK]["mib"]
+    assert mib["clean"]["mean"] == 150.0 and mib["clean"]["se"] == pytest.approx(50.0)  # std (ddof 1) 70.7 / sqrt 2
+    assert mib[noise]["relative"]["values"] == pytest.approx([0.8, 0.6])
+    assert mib[noise]["relative"]["mean"] == pytest.approx(0.7) and mib[noise]["relative"]["se"] == pytest.approx(0.1)
+    assert mib[backgrounds]["relative"]["mean"] == pytest.approx(0.75)  # (0.5 + 1.0) / 2
+    assert "drq_sac" not in summary[TASK]  # not in the results
+    lines = robustness_table(summary, conditions).splitlines()
+    assert lines[2] == "| HurdleWalkerWalk-v0 | MIB | 150 ± 50.0 | 100 ± 20.0 | 125 ± 75.0 | 0.70 ± 0.10 | 0.75 ± 0.25 |"
+    assert lines[3] == "| HurdleWalkerWalk-v0 | Vanilla SAC | 50.0 | 45.0 | 0.0 | 0.90 | 0.00 |"
+
+    # Table 3 appears when the grid holds MIB's ablations; its columns are without and with noise.
+    results.append(zero_shot_result("mib_non_kl", 0, {"clean": 10.0, noise: 5.0, backgrounds: 1.0}))
+    learning = load_benchmark()
+    zero_shot = ZeroShot(noise_stds=(0.1,), table_std=0.1, episodes=2)
+    learning.robustness_reports(tmp_path, results, ["mib", "mib_non_kl", "vanilla_sac"], zero_shot, "test", "cmd")
+    ablation = (tmp_path / "ablation.md").read_text().splitlines()
+    assert "| task | method | clean | white noise std 0.1 | relative, white noise std 0.1 |" in ablation
+    assert "| HurdleWalkerWalk-v0 | Non-KL | 10.0 | 5.0 | 0.50 |" in ablation
+    assert not any("Vanilla SAC" in line for line in ablation)
+    table2 = json.loads((tmp_path / "robustness.json").read_text())["summary"][TASK]
+    assert set(table2) == {"mib", "mib_non_kl", "vanilla_sac"}
 
 
 def fake_result(method: str, task: str, seed: int, final_returns: list[float]) -> dict:
