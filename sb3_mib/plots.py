@@ -220,6 +220,13 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--smooth", type=int, default=1, help="moving average over this many episodes (monitor source)")
     parser.add_argument("--action-repeat", type=int, help="override the runs' action repeat")
     parser.add_argument("--title", help="plot title (default: the env id)")
+    parser.add_argument(
+        "--random-episodes",
+        type=int,
+        default=0,
+        metavar="N",
+        help="draw a random policy's mean return over N episodes as a dashed line (env options of the first run)",
+    )
     parser.add_argument("-o", "--output", type=Path, default=Path("learning_curve.png"), help="PNG file")
     return parser
 
@@ -249,9 +256,20 @@ def main(argv: Sequence[str] | None = None) -> Path:
         if not runs:
             raise ValueError("nothing to plot: pass -f LOG_FOLDER --algo ALGO ..., or --run LABEL=RUN_DIR")
         source, panels = collect(runs, args.env, args.source, args.smooth, args.action_repeat)
+        if args.random_episodes < 0:
+            raise ValueError(f"--random-episodes must be >= 0, got {args.random_episodes}")
     except (ValueError, FileNotFoundError) as error:
         raise SystemExit(f"sb3_mib.plots: error: {error}") from error
-    stats = plot(panels, args.title or args.env, args.output)
+    references = None
+    if args.random_episodes:
+        from sb3_mib.grid import random_policy_returns
+
+        # What the runs' returns must beat to show that anything was learned.
+        env_kwargs, _ = read_run_config(next(iter(runs.values()))[0], args.env)
+        random_return = float(np.mean(random_policy_returns(args.env, env_kwargs, args.random_episodes)))
+        references = {f"random policy ({args.random_episodes} episodes)": random_return}
+        print(f"random policy: mean return {random_return:.1f} over {args.random_episodes} episodes")
+    stats = plot(panels, args.title or args.env, args.output, references=references)
     for panel, by_method in stats.items():
         for label, band in by_method.items():
             print(

@@ -5,7 +5,8 @@ It runs the three commands of the full pipeline in turn, printing each one so it
 1. ``python -m sb3_mib.train`` (rl-zoo3): a short MIB training on a hurdle task, with a progress bar,
    periodic evaluation and a saved model in ``<folder>/mib_sac/<env>_<id>/``;
 2. ``python -m sb3_mib.evaluate``: the robustness table (clean, white noise, natural backgrounds);
-3. ``python -m sb3_mib.plots``: the learning curve as a PNG.
+3. ``python -m sb3_mib.plots``: the learning curve as a PNG, with a random policy's return as a reference line
+   (what the curve must clear to show that anything was learned).
 
 The scale-down from the paper, stated because results at this size say nothing about the paper's numbers:
 2000 agent steps (4000 environment steps, against the paper's 500K), 48x48 images instead of 84x84,
@@ -52,7 +53,10 @@ def commands(
         "sb3_mib.evaluate", "--env", env_id, "-f", str(folder), "--algo", "mib_sac", "-n", str(eval_episodes),
         "--noise-stds", "0.1", "-o", str(folder / "evaluation"),
     ]  # fmt: skip
-    plot = ["sb3_mib.plots", "--env", env_id, "-f", str(folder), "--algo", "mib_sac", "-o", str(folder / "learning_curve.png")]
+    plot = [
+        "sb3_mib.plots", "--env", env_id, "-f", str(folder), "--algo", "mib_sac", "-o", str(folder / "learning_curve.png"),
+        "--random-episodes", str(eval_episodes),
+    ]  # fmt: skip
     return [*runs, evaluate, plot]
 
 

@@ -231,3 +231,8 @@ def test_quickstart_pipeline_at_a_tiny_scale(tmp_path: Path, capsys: pytest.Capt
     assert (folder / "mib_sac" / f"{ENV_DIR}_1" / f"{ENV_DIR}.zip").is_file()
     assert (folder / "evaluation" / "evaluation.md").is_file()
     assert (folder / "learning_curve.png").read_bytes()[:4] == b"\x89PNG"
+    # The curve's reference line: a random policy on the run's own env options (32x32, 10-step episodes).
+    from sb3_mib.grid import random_policy_returns
+
+    expected = np.mean(random_policy_returns(ENV_ID, {"image_size": 32, "render_quality": "fast", "max_episode_steps": 10}, 1))
+    assert f"random policy: mean return {expected:.1f} over 1 episodes" in out
