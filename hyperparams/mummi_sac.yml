@@ -1,6 +1,7 @@
-# MuMMI's objective on SAC (Chen et al. 2021: product-of-experts fusion, InfoNCE between the joint and each modality's
-# expert; sb3_mib/baselines/mummi_sac.py says how it differs from MuMMI's Dreamer-based original). SAC-AE's SAC with
-# MIB's settings (SPEC section 3), plus MuMMI's loss trained by its own Adam at MIB's rate.
+# MuMMI's objective on SAC (Chen et al. 2021: product-of-experts fusion, InfoNCE between the predicted next state and
+# each modality's expert of the next observation; sb3_mib/baselines/mummi_sac.py says how it differs from MuMMI's
+# Dreamer-based original). SAC-AE's SAC with MIB's settings (SPEC section 3), plus MuMMI's loss trained by its own
+# Adam at MIB's rate.
 # Used by `python -m rl_zoo3.train --algo mummi_sac` and `python -m sb3_mib.train --algo mummi_sac`.
 #
 # n_timesteps counts AGENT steps (SB3's total_timesteps); the paper counts ENVIRONMENT steps = agent steps x action_repeat.

@@ -312,7 +312,7 @@ def test_mummi_features_are_the_product_of_experts():
     assert model.policy.actor.latent_pi[0].in_features == 8  # the actor takes j_t
 
 
-def test_mummi_loss_is_the_infonce_of_the_joint_against_each_expert():
+def test_mummi_loss_is_the_weighted_sum_of_its_per_expert_infonce_terms():
     queries, keys = th.tensor([[0.0, 0.0], [1.0, 1.0]]), th.tensor([[0.0, 1.0], [1.0, 1.0]])
     assert th.allclose(mse_scores(queries, keys), -th.tensor([[1.0, 2.0], [1.0, 0.0]]))
     model = filled(make_tiny("mummi_sac", contrastive_coef=0.5))

@@ -260,3 +260,15 @@ def test_frame_stacked_envs_get_the_frame_once_buffer_by_default():
     assert type(make_model(replay_buffer_class=DictReplayBuffer).replay_buffer) is DictReplayBuffer
     # Without the env's stacking contract, SB3's choice stands.
     assert type(make_model(TinyMultimodalEnv(expose_frame_stack=False)).replay_buffer) is DictReplayBuffer
+
+
+def test_training_metrics_stay_on_the_device_until_the_logger_is_read():
+    model = filled(make_model())
+    model.logger.name_to_value.clear()
+    model.train(gradient_steps=3, batch_size=BATCH)
+    pending = model._logger.name_to_value  # the logger itself, read without recording the pending sums
+    assert "train/kl" not in pending and model._metric_counts["kl"] == 3 and model._metric_counts["actor_loss"] == 2
+    expected = {name: float(total) / model._metric_counts[name] for name, total in model._metric_sums.items()}
+    values = model.logger.name_to_value  # reading the model's logger records the means since they were last read
+    assert {name: values[f"train/{name}"] for name in expected} == pytest.approx(expected, rel=1e-6)
+    assert not model._metric_sums

@@ -6,17 +6,40 @@ MuMMI's representation, as in its official code (``mummi.py``, ``models.py``), w
     (mu_m, sigma_m) = expert_m(c_t^m)          an MLP per modality, sigma = softplus + 0.1 ("Embed2prob")
     j_t = sum_m (mu_m / sigma_m) / (sum_m 1 / sigma_m + 0.01)      product-of-experts fusion (MuMMI's "basic" PoE,
                                                                     weights 1/sigma; 0.01 acts as a zero-mean prior)
-    L = - sum_m InfoNCE( g(j_t), mu_m )        g: Linear + ReLU ("z2embed"); score h[b, l] = -|| g(j_b) - mu_m[l] ||^2
-                                                (the "mse" kernel: it pulls each expert's mean towards the fused code)
+    s_{t+1} = P(j_t, a_t)                      a transition MLP, the one-step stand-in for MuMMI's recurrent latent state
+    L = - sum_m InfoNCE( g(s_{t+1}), mu_m(o_{t+1}) )     g: Linear + ReLU ("z2embed"); the mse kernel
+          h[b, l] = -|| g(s_{t+1})[b] - mu_m(o_{t+1})[l] ||^2, the B - 1 other next observations as negatives
 
-SAC's actor and critic take j_t; the critic loss and L train the encoders and the experts (L with its own Adam at
-MIB's rate 1e-4); the actor sees j_t detached. Random shift (pad 4) as in MIB's pipeline.
+SAC's actor and critic take j_t; the critic loss and L train the encoders and the experts (L, with P and g, by its
+own Adam at MIB's rate 1e-4); the actor sees j_t detached. Random shift (pad 4) as in MIB's pipeline; the keys are
+the online experts on the first of the K shifted copies of o_{t+1} that the TD target reads.
 
-How this differs from MuMMI's original (Dreamer-based, TensorFlow, which the paper ran): there j_t is the input of
-a recurrent state-space model whose latent state (trained with a KL to its prior and reward prediction) feeds an
-actor-critic learned in imagination, and the InfoNCE contrasts g(latent state) rather than g(j_t) with the
-experts. Here there is no world model: SAC on j_t, and the critic's TD loss replaces reward prediction. MuMMI's
-per-modality weights of the InfoNCE (0.001 for touch) become one weight per loss, ``contrastive_coef``.
+Why this task. MuMMI contrasts g(latent state) with the experts of the step the state describes. That state is its
+RSSM's posterior: the deterministic part comes from the previous state and action through a GRU, and the stochastic
+part, which does see the fused code, is held near the prior p(s_t | s_{t-1}, a_{t-1}) by the KL term (3 free nats),
+so the state is mostly a prediction from the past and the action that each expert must agree with. Our first version
+contrasted g(j_t) with the mu_m that j_t averages: the query contained its keys, and on Hurdle Walker Walk the
+proprio term reached 92-94% accuracy (batch 128, seeds 0 and 1) within 1000 updates, an easy match, since j_t is
+computed from its keys. Here the query is a prediction from the current code and the action, as the RSSM's prior (so
+P takes a_t), and the keys are the experts of the next observation, which the query has not seen (the same probe:
+38-42% after 1000 updates).
+
+Why online keys. In MuMMI the InfoNCE's gradient reaches the experts' means (its world model has no target network):
+the mse kernel pulls every modality's expert towards one shared predicted code, the consistency between modalities
+that is MuMMI's point. With the EMA target encoder's experts as keys (as MIB's and DB's InfoNCE) the experts would
+be trained through the query only; in our probe the task was then learned far more slowly (Hurdle Walker Walk, 1000
+updates, seed 0: 7% proprio accuracy against 38%, and the proprio InfoNCE above its chance value log B). The cost:
+one more pass of the encoders, forward and backward, over B next observations.
+
+What remains different from MuMMI's original (Dreamer-based, TensorFlow, which the paper ran): no world model. The
+prediction is one step from j_t, whose only memory is the frame stack, not a recurrent state over 50-step sequences;
+it is deterministic (no stochastic state, no KL to a prior, so none of the posterior's few nats about the current
+step); there is no reward prediction (the critic's TD loss stands in for it), and the actor and critic are SAC on
+j_t rather than learned in imagination from the latent state. MuMMI's negatives are all B x T steps
+of its sequences (neighbouring steps of one episode among them); ours are the minibatch's other transitions. MuMMI's
+masks for missing modalities (its flags) are absent, and its per-modality weights of the InfoNCE (0.001 for touch)
+become one weight for all, ``contrastive_coef``. Its kernels are "mse" (the one it trains with, kept here) and
+"bilinear" (a plain dot product).
 """
 
 from __future__ import annotations
@@ -27,6 +50,7 @@ from typing import Any, ClassVar
 import torch as th
 from gymnasium import spaces
 from stable_baselines3.common.policies import BasePolicy
+from stable_baselines3.common.preprocessing import get_action_dim
 from stable_baselines3.common.torch_layers import BaseFeaturesExtractor
 from stable_baselines3.common.type_aliases import GymEnv, Schedule
 from torch import nn
@@ -94,12 +118,13 @@ class PoEExtractor(BaseFeaturesExtractor):
 
 
 class MuMMIPolicy(ConcatPolicy):
-    """SAC-AE's actor and critic on the product-of-experts code j_t, plus MuMMI's transform g of j_t.
+    """SAC-AE's actor and critic on the product-of-experts code j_t, plus MuMMI's transform g and a transition P.
 
     :param observation_space: as :class:`~sb3_mib.baselines.common.ConcatPolicy`
     :param action_space: as :class:`~sb3_mib.baselines.common.ConcatPolicy`
     :param lr_schedule: as :class:`~sb3_mib.baselines.common.ConcatPolicy`
     :param features_extractor_class: the encoder class (:class:`PoEExtractor` or a subclass)
+    :param transition_hidden_dim: hidden width of the transition P (200, the width of MuMMI's RSSM)
     :param kwargs: :class:`~sb3_mib.baselines.common.ConcatPolicy`'s other arguments
     """
 
@@ -111,8 +136,10 @@ class MuMMIPolicy(ConcatPolicy):
         action_space: spaces.Box,
         lr_schedule: Schedule,
         features_extractor_class: type[BaseFeaturesExtractor] = PoEExtractor,
+        transition_hidden_dim: int = 200,
         **kwargs: Any,
     ):
+        self.transition_hidden_dim = transition_hidden_dim
         super().__init__(
             observation_space, action_space, lr_schedule, features_extractor_class=features_extractor_class, **kwargs
         )
@@ -121,12 +148,33 @@ class MuMMIPolicy(ConcatPolicy):
         super()._build(lr_schedule)
         assert isinstance(self.encoder, PoEExtractor), "features_extractor_class must subclass PoEExtractor"
         latent_dim = self.encoder.features_dim
+        # P: the one-step stand-in for the RSSM's prior, s_{t+1} from (j_t, a_t).
+        self.transition = nn.Sequential(
+            nn.Linear(latent_dim + get_action_dim(self.action_space), self.transition_hidden_dim),
+            nn.ReLU(),
+            nn.Linear(self.transition_hidden_dim, latent_dim),
+        )
         self.joint_transform = nn.Sequential(nn.Linear(latent_dim, latent_dim), nn.ReLU())  # MuMMI's z2embed
-        self.joint_transform.apply(sac_ae_weight_init)
+        for module in (self.transition, self.joint_transform):
+            module.apply(sac_ae_weight_init)
+
+    def _get_constructor_parameters(self) -> dict[str, Any]:
+        data = super()._get_constructor_parameters()
+        data.update(transition_hidden_dim=self.transition_hidden_dim)
+        return data
+
+    def contrastive_queries(self, features: th.Tensor, actions: th.Tensor) -> th.Tensor:
+        """MuMMI's queries ``g(P(j_t, a_t))``, ``[B, latent_dim]``.
+
+        :param features: ``[B, latent_dim]`` the fused codes j_t
+        :param actions: ``[B, action_dim]`` the actions taken (scaled to [-1, 1], as the replay buffer holds them)
+        """
+        return self.joint_transform(self.transition(th.cat([features, actions], dim=1)))
 
     def mummi_parameters(self) -> Iterator[nn.Parameter]:
-        """What MuMMI's loss trains: the encoders, the experts and the transform g."""
+        """What MuMMI's loss trains: the encoders, the experts, the transition P and the transform g."""
         yield from self.encoder.parameters()
+        yield from self.transition.parameters()
         yield from self.joint_transform.parameters()
 
 
@@ -136,7 +184,7 @@ def mse_scores(queries: th.Tensor, keys: th.Tensor) -> th.Tensor:
 
 
 class MuMMISAC(ConcatSAC):
-    """SAC on MuMMI's product-of-experts code, with MuMMI's InfoNCE between the joint and each modality's expert.
+    """SAC on MuMMI's product-of-experts code, with MuMMI's InfoNCE between the predicted next state and each expert.
 
     :param policy: the policy (``"MuMMIPolicy"``)
     :param env: the training env
@@ -170,28 +218,22 @@ class MuMMISAC(ConcatSAC):
             raise ValueError(f"MuMMISAC trains a MuMMIPolicy (policy='MuMMIPolicy'); got {type(self.policy).__name__}.")
         self._auxiliary_params = list(self.policy.mummi_parameters())
         self.auxiliary_optimizer = th.optim.Adam(self._auxiliary_params, lr=self.mummi_learning_rate)
-        self._expert_means: th.Tensor | None = None
-
-    def _encode(self, inputs: dict[str, th.Tensor]) -> th.Tensor:
-        # One pass through the encoders gives both j_t (for the critic) and the experts' means (for the InfoNCE).
-        means, stds = self.policy.encoder.expert_distributions(inputs)
-        self._expert_means = means
-        return self.policy.encoder.fuse(means, stds)
 
     def _auxiliary_loss(
         self, features: th.Tensor, actions: th.Tensor, next_inputs: dict[str, th.Tensor], metrics: dict[str, list[th.Tensor]]
     ) -> th.Tensor:
-        """``contrastive_coef * sum_m InfoNCE(g(j_t), mu_m)`` with the mse kernel, on the first augmented copy."""
-        assert self._expert_means is not None, "_encode runs before _auxiliary_loss"
-        means = self._expert_means[:, : features.shape[0]]
-        queries = self.policy.joint_transform(features)
-        info_nce = th.stack([losses.info_nce_from_scores(mse_scores(queries, mean)) for mean in means])
+        """``contrastive_coef * sum_m InfoNCE(g(P(j_t, a_t)), mu_m(o_{t+1}))``, mse kernel, first augmented copy."""
+        policy = self.policy
+        batch = actions.shape[0]
+        next_first = {key: value[:batch] for key, value in next_inputs.items()}
+        # The online experts, with gradient: the mse kernel pulls each one towards the shared prediction (MuMMI's point).
+        next_means, _ = policy.encoder.expert_distributions(next_first)
+        queries = policy.contrastive_queries(features, actions)
+        scores = [mse_scores(queries, means) for means in next_means]
+        info_nce = th.stack([losses.info_nce_from_scores(score) for score in scores])
         loss = self.contrastive_coef * info_nce.sum()
-        for key, value in zip(self.policy.encoder.codes.encoders, info_nce, strict=True):
+        for key, value, score in zip(policy.encoder.codes.encoders, info_nce, scores, strict=True):
             metrics[f"mummi_info_nce_{key}"].append(value.detach())
+            metrics[f"mummi_info_nce_accuracy_{key}"].append(losses.contrastive_accuracy(score.detach()))
         metrics["mummi_loss"].append(loss.detach())
-        self._expert_means = None
         return loss
-
-    def _excluded_save_params(self) -> list[str]:
-        return [*super()._excluded_save_params(), "_expert_means"]

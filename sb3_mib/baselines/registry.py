@@ -54,7 +54,7 @@ CONTENDERS: dict[str, Contender] = {
     ),
     "drq_sac": Contender(DrQSAC, {"policy": "ConcatPolicy"}, "DrQ", "drq_sac"),
     "db_sac": Contender(DBSAC, {"policy": "DBPolicy"}, "DB", "db_sac"),
-    "mummi_sac": Contender(MuMMISAC, {"policy": "MuMMIPolicy"}, "MuMMI (on SAC)", "mummi_sac"),
+    "mummi_sac": Contender(MuMMISAC, {"policy": "MuMMIPolicy"}, "MuMMI (SAC)", "mummi_sac"),
 }
 
 

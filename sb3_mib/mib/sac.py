@@ -21,11 +21,11 @@ from typing import Any, ClassVar, TypeVar
 import torch as th
 from stable_baselines3 import SAC as SB3SAC
 from stable_baselines3.common.buffers import ReplayBuffer
+from stable_baselines3.common.logger import Logger
 from stable_baselines3.common.noise import ActionNoise
 from stable_baselines3.common.policies import BasePolicy
 from stable_baselines3.common.preprocessing import preprocess_obs
 from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, Schedule
-from stable_baselines3.common.utils import polyak_update
 from stable_baselines3.sac.policies import SACPolicy
 
 from sb3_mib import losses
@@ -63,6 +63,11 @@ class SAC(SB3SAC):
     # Policies for which the frame-once replay buffer is the default (subclasses name their own).
     frame_once_policies: ClassVar[tuple[type[BasePolicy], ...]] = (MIBPolicy,)
     mib_optimizer: th.optim.Adam | None
+    # Views of the policy's parameters, rebuilt by _setup_model: what each optimizer steps and each EMA moves.
+    _q_params: list[th.Tensor]
+    _q_target_params: list[th.Tensor]
+    _encoder_params: list[th.Tensor]
+    _encoder_target_params: list[th.Tensor]
 
     def __init__(
         self,
@@ -116,6 +121,9 @@ class SAC(SB3SAC):
         self.actor_update_interval = actor_update_interval
         self.image_pad = image_pad
         self.mib_optimizer = None
+        # Training metrics summed on the device between two log dumps (see _end_train).
+        self._metric_sums: dict[str, th.Tensor] = {}
+        self._metric_counts: dict[str, int] = {}
         super().__init__(
             policy,
             env,
@@ -172,10 +180,10 @@ class SAC(SB3SAC):
             or not issubclass(self.policy_class, self.frame_once_policies)
         ):
             return
-        try:
-            frame_stacks = self.env.get_attr("frame_stack")
-        except AttributeError:
+        # has_attr, not get_attr in a try: a SubprocVecEnv worker asked for a missing attribute dies (EOFError).
+        if not self.env.has_attr("frame_stack"):
             return  # no stacking contract: SB3's DictReplayBuffer stores whole observations
+        frame_stacks = self.env.get_attr("frame_stack")
         self.replay_buffer_class = FrameStackReplayBuffer
         self.replay_buffer_kwargs = {"frame_stack": int(frame_stacks[0]), **self.replay_buffer_kwargs}
 
@@ -302,17 +310,39 @@ class SAC(SB3SAC):
             actor_features = q_features if shared else self.policy.actor_extractor(inputs)
             self._update_actor_and_temperature(actor_features, q_features, ent_coef, metrics)
         if step % self.target_update_interval == 0:
-            polyak_update(self._q_params, self._q_target_params, self.tau)
-            polyak_update(self._encoder_params, self._encoder_target_params, self.encoder_tau)
+            with th.no_grad():  # target <- target + tau (online - target): one fused kernel per list, no Python loop
+                th._foreach_lerp_(self._q_target_params, self._q_params, self.tau)
+                th._foreach_lerp_(self._encoder_target_params, self._encoder_params, self.encoder_tau)
 
     def _end_train(self, gradient_steps: int, metrics: dict[str, list[th.Tensor]]) -> None:
-        """Count the updates and log the metrics' means, with one device-to-host transfer for all of them."""
+        """Count the updates and add the metrics to running sums kept on the device: no gradient step waits for it.
+
+        The sums are recorded in SB3's logger (as means, one device-to-host transfer for all of them) when the logger
+        is next used: when SB3 dumps its logs, when an evaluation callback logs, or when a user reads
+        ``model.logger.name_to_value``. ``train/<name>`` is then the mean over every gradient step since.
+        """
         self._n_updates += gradient_steps
-        self.logger.record("train/n_updates", self._n_updates, exclude="tensorboard")
-        names = list(metrics)
-        means = th.stack([th.stack(metrics[name]).float().mean() for name in names]).cpu().numpy()
+        self._logger.record("train/n_updates", self._n_updates, exclude="tensorboard")
+        for name, values in metrics.items():
+            total = th.stack(values).float().sum()
+            self._metric_sums[name] = self._metric_sums[name] + total if name in self._metric_sums else total
+            self._metric_counts[name] = self._metric_counts.get(name, 0) + len(values)
+
+    def _record_metrics(self) -> None:
+        """Record the means of the pending metric sums in SB3's logger (one transfer) and start new sums."""
+        if not self._metric_sums:
+            return
+        names = list(self._metric_sums)
+        means = th.stack([self._metric_sums[name] / self._metric_counts[name] for name in names]).cpu().numpy()
+        self._metric_sums, self._metric_counts = {}, {}
         for name, value in zip(names, means, strict=True):
-            self.logger.record(f"train/{name}", float(value))
+            self._logger.record(f"train/{name}", float(value))
+
+    @property
+    def logger(self) -> Logger:
+        """SB3's logger, holding the training metrics still pending on the device (recorded on this access)."""
+        self._record_metrics()
+        return self._logger
 
     def _mib_loss(
         self, joint: th.Tensor, actions: th.Tensor, next_joint_target: th.Tensor, metrics: dict[str, list[th.Tensor]]
@@ -375,7 +405,8 @@ class SAC(SB3SAC):
     def _excluded_save_params(self) -> list[str]:
         # The parameter lists are views of the policy, rebuilt by _setup_model.
         derived = ["_q_params", "_q_target_params", "_encoder_params", "_encoder_target_params", "_critic_params"]
-        return [*super()._excluded_save_params(), *derived, "_actor_params", "_mib_params"]
+        metrics = ["_metric_sums", "_metric_counts"]
+        return [*super()._excluded_save_params(), *derived, "_actor_params", "_mib_params", *metrics]
 
     def _get_torch_save_params(self) -> tuple[list[str], list[str]]:
         state_dicts, variables = super()._get_torch_save_params()
