@@ -26,7 +26,12 @@ try:
 except ImportError:  # pragma: no cover
     psutil = None
 
-__all__ = ["FrameStackReplayBuffer", "frame_stack_memory_bytes", "replay_buffer_nbytes"]
+__all__ = ["STORAGES", "FrameStackReplayBuffer", "frame_stack_memory_bytes", "replay_buffer_nbytes"]
+
+# Where sample() gathers its batches from (see FrameStackReplayBuffer's ``storage``).
+STORAGES = ("auto", "host", "device")
+# What "auto" leaves free on the GPU for the networks, activations and the compiled step.
+_DEVICE_HEADROOM_BYTES = 4 * 2**30
 
 
 def _frame_stacks(observation_space: spaces.Dict, frame_stack: int | Mapping[str, int]) -> dict[str, int]:
@@ -201,6 +206,12 @@ class FrameStackReplayBuffer(DictReplayBuffer):
         dict ``{key: k}`` naming the image keys (the others are stored per step). Must match the env's stacking.
     :param min_episode_length: episode length (agent steps) down to which no transition is ever lost; it sizes the
         frame store's reserve for the first stacks of episodes (``k * (ceil(buffer_size / L) + 1)`` frames per env).
+    :param storage: where ``sample`` draws its indices and gathers its batches. ``"host"``: numpy, then one copy of
+        the batch to ``device`` (through pinned memory, without blocking, when ``device`` is CUDA). ``"device"``: a
+        copy of every array on ``device``, kept up to date by ``add`` (one frame and one row per env and step), so
+        that a batch is drawn and gathered there and nothing is copied from the host. ``"auto"`` (default):
+        ``"device"`` when ``device`` is CUDA and the arrays fit in its free memory with 4 GiB to spare, else
+        ``"host"``. The numpy arrays stay the reference in every case (``add``'s checks, pickling).
     """
 
     observation_space: spaces.Dict
@@ -216,7 +227,10 @@ class FrameStackReplayBuffer(DictReplayBuffer):
         handle_timeout_termination: bool = True,
         frame_stack: int | Mapping[str, int] = 3,
         min_episode_length: int = 250,
+        storage: str = "auto",
     ):
+        if storage not in STORAGES:
+            raise ValueError(f"storage must be one of {STORAGES}, got {storage!r}")
         if not isinstance(observation_space, spaces.Dict):
             raise TypeError(f"{type(self).__name__} needs a Dict observation space, got {observation_space}")
         if optimize_memory_usage:
@@ -237,8 +251,9 @@ class FrameStackReplayBuffer(DictReplayBuffer):
         layout = _storage_layout(
             self.buffer_size, observation_space, action_space, n_envs, self.frame_stack, min_episode_length
         )
+        needed = sum(int(np.prod(shape)) * dtype.itemsize for shape, dtype in layout.values())
+        self.storage = self._resolve_storage(storage, needed)
         if psutil is not None:
-            needed = sum(int(np.prod(shape)) * dtype.itemsize for shape, dtype in layout.values())
             available = psutil.virtual_memory().available
             if needed > available:
                 warnings.warn(
@@ -257,6 +272,41 @@ class FrameStackReplayBuffer(DictReplayBuffer):
             else:
                 setattr(self, group, np.zeros(shape, dtype=dtype))
         self._reset_streams()
+        self._device_arrays: dict[str, th.Tensor] | None = None  # built on first use (see _mirror)
+        self._mirror_device: th.device | None = None
+
+    def _resolve_storage(self, storage: str, needed: int) -> str:
+        if storage != "auto":
+            return storage
+        if self.device.type != "cuda":
+            return "host"
+        free, _ = th.cuda.mem_get_info(self.device)
+        return "device" if needed + _DEVICE_HEADROOM_BYTES <= free else "host"
+
+    def _host_arrays(self) -> dict[str, np.ndarray]:
+        """Every stored array by name ("frames/image", "actions", ...): what the device copy mirrors."""
+        arrays = {f"{group}/{key}": array for group in ("frames", "stack_starts", "observations", "next_observations")
+                  for key, array in getattr(self, group).items()}  # fmt: skip
+        arrays.update({name: getattr(self, name) for name in ("actions", "rewards", "dones", "timeouts")})
+        return arrays
+
+    def _mirror(self) -> dict[str, th.Tensor]:
+        """The device copy of every array, (re)built from the numpy arrays when missing or on another device."""
+        # SB3 may move a loaded buffer to another device (load_replay_buffer sets ``device``): rebuild there.
+        if self._device_arrays is None or self._mirror_device != self.device:
+            self._device_arrays = {name: th.as_tensor(array).to(self.device) for name, array in self._host_arrays().items()}
+            self._mirror_device = self.device
+        return self._device_arrays
+
+    def _mirror_writes(self, pos: int, frame_slots: dict[str, list[np.ndarray]]) -> None:
+        """Copy what one ``add`` wrote (the frames at ``frame_slots``, per env, and the rows at ``pos``) to the device."""
+        mirror = self._mirror()
+        for key, slots in frame_slots.items():
+            for env_idx, slot in enumerate(slots):
+                mirror[f"frames/{key}"][slot, env_idx] = th.as_tensor(self.frames[key][slot, env_idx]).to(self.device)
+        for name, array in self._host_arrays().items():
+            if not name.startswith("frames/"):
+                mirror[name][pos] = th.as_tensor(array[pos]).to(self.device)
 
     def _reset_streams(self) -> None:
         # Frames written so far per key and env (absolute, never wrapped), which env must start a new stack,
@@ -319,6 +369,7 @@ class FrameStackReplayBuffer(DictReplayBuffer):
                 )
             image_obs[key] = (o, n)
 
+        frame_slots: dict[str, list[np.ndarray]] = {key: [] for key in self.image_keys}
         for e in range(self.n_envs):
             # A new stack when the episode restarted, or when obs is not the previous next_obs (env reset by learn())
             new_stack = bool(self.episode_start[e]) or not all(
@@ -327,12 +378,14 @@ class FrameStackReplayBuffer(DictReplayBuffer):
             for key in self.image_keys:
                 o, n = image_obs[key]
                 k, capacity, written = self.frame_stack[key], len(self.frames[key]), self.frames_written[key]
+                first = written[e]
                 if new_stack:
                     self.frames[key][np.arange(written[e], written[e] + k) % capacity, e] = o[e]
                     written[e] += k
                 self.stack_starts[key][pos, e] = written[e] - k
                 self.frames[key][written[e] % capacity, e] = n[e, -1]
                 written[e] += 1
+                frame_slots[key].append(np.arange(first, written[e]) % capacity)
 
         for key in self.observations.keys():
             shape = (self.n_envs, *self.obs_shape[key])  # type: ignore[index]
@@ -346,6 +399,8 @@ class FrameStackReplayBuffer(DictReplayBuffer):
             self.timeouts[pos] = np.array([info.get("TimeLimit.truncated", False) for info in infos])
         # Both termination and truncation end the episode: the VecEnv resets, the next obs is a first stack
         self.episode_start[:] = np.asarray(done, dtype=bool).reshape(self.n_envs)
+        if self.storage == "device":
+            self._mirror_writes(pos, frame_slots)
 
         self.pos += 1
         if self.pos == self.buffer_size:
@@ -394,12 +449,57 @@ class FrameStackReplayBuffer(DictReplayBuffer):
         total = int(self.n_valid.sum())
         if total == 0:
             raise ValueError("Cannot sample from an empty replay buffer")
+        if self.storage == "device":
+            return self._sample_on_device(batch_size, total, env)
         flat = np.random.randint(0, total, size=batch_size)
         ends = np.cumsum(self.n_valid)
         env_indices = np.searchsorted(ends, flat, side="right")
         age = flat - (ends[env_indices] - self.n_valid[env_indices])
         batch_inds = (self.pos - 1 - age) % self.buffer_size
         return self._get_samples(batch_inds, env=env, env_indices=env_indices)
+
+    def _sample_on_device(self, batch_size: int, total: int, env: VecNormalize | None) -> DictReplayBufferSamples:
+        # The same draw as the host path (uniform over the valid transitions), with torch's RNG on the device.
+        flat = th.randint(0, total, (batch_size,), device=self.device)
+        n_valid = th.as_tensor(self.n_valid).to(self.device)  # n_envs numbers
+        ends = th.cumsum(n_valid, dim=0)
+        env_indices = th.searchsorted(ends, flat, right=True)
+        age = flat - (ends[env_indices] - n_valid[env_indices])
+        batch_inds = (self.pos - 1 - age) % self.buffer_size
+        return self._gather_on_device(batch_inds, env_indices, env)
+
+    def _gather_on_device(
+        self, batch_inds: th.Tensor, env_indices: th.Tensor, env: VecNormalize | None = None
+    ) -> DictReplayBufferSamples:
+        """``_get_samples`` from the device copy: the same batch as the host path for the same indices."""
+        if env is not None:
+            raise ValueError("storage='device' gathers on the device and cannot apply VecNormalize: use storage='host'")
+        mirror = self._mirror()
+        obs, next_obs = {}, {}
+        for key in self.image_keys:
+            frames, k = mirror[f"frames/{key}"], self.frame_stack[key]
+            window = mirror[f"stack_starts/{key}"][batch_inds, env_indices][:, None] + th.arange(k + 1, device=self.device)
+            gathered = frames[window % len(frames), env_indices[:, None]]
+            shape = (len(batch_inds), *self.obs_shape[key])  # type: ignore[index]
+            obs[key] = gathered[:, :k].reshape(shape)
+            next_obs[key] = gathered[:, 1:].reshape(shape)
+        for key in self.observations.keys():
+            obs[key] = mirror[f"observations/{key}"][batch_inds, env_indices]
+            next_obs[key] = mirror[f"next_observations/{key}"][batch_inds, env_indices]
+        dones = mirror["dones"][batch_inds, env_indices] * (1 - mirror["timeouts"][batch_inds, env_indices])
+        return DictReplayBufferSamples(
+            observations={key: obs[key] for key in self.observation_space.spaces},
+            actions=mirror["actions"][batch_inds, env_indices],
+            next_observations={key: next_obs[key] for key in self.observation_space.spaces},
+            dones=dones.reshape(-1, 1),
+            rewards=mirror["rewards"][batch_inds, env_indices].reshape(-1, 1),
+        )
+
+    def to_torch(self, array: np.ndarray, copy: bool = True) -> th.Tensor:
+        """A batch array on ``device``; to CUDA through pinned memory without blocking (the host storage's path)."""
+        if th.device(self.device).type == "cuda":
+            return th.from_numpy(np.ascontiguousarray(array)).pin_memory().to(self.device, non_blocking=True)
+        return super().to_torch(array, copy=copy)
 
     def _get_samples(  # type: ignore[override]
         self,
@@ -419,6 +519,9 @@ class FrameStackReplayBuffer(DictReplayBuffer):
             env_indices = np.random.randint(0, high=self.n_envs, size=(len(batch_inds),))
         if not self.valid_mask(batch_inds, env_indices).all():
             raise IndexError("Some requested transitions are not stored (empty slot or frames overwritten)")
+        if self.storage == "device":
+            as_device = lambda indices: th.as_tensor(np.asarray(indices)).to(self.device)  # noqa: E731
+            return self._gather_on_device(as_device(batch_inds), as_device(env_indices), env)
 
         obs, next_obs = {}, {}
         for key in self.image_keys:
@@ -453,8 +556,10 @@ class FrameStackReplayBuffer(DictReplayBuffer):
         )
 
     def __getstate__(self) -> dict[str, Any]:
-        # Pickle only what was written: a buffer saved before it is full stays small on disk
+        # Pickle only what was written: a buffer saved before it is full stays small on disk; the device copy is
+        # rebuilt from the numpy arrays on first use
         state = self.__dict__.copy()
+        state["_device_arrays"] = None
         used = self.buffer_size if self.full else self.pos
         state["_shapes"] = {}
         for name in ("observations", "next_observations", "frames", "stack_starts"):
@@ -479,4 +584,6 @@ class FrameStackReplayBuffer(DictReplayBuffer):
                 state[name] = array
             else:
                 state[name][key] = array
+        state.setdefault("storage", "host")  # buffers pickled before the device storage existed
+        state.setdefault("_device_arrays", None)
         self.__dict__.update(state)

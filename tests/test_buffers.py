@@ -138,9 +138,11 @@ def fill(buffers: tuple[Any, ...], stream: Iterator) -> None:
 
 @pytest.mark.parametrize("n_envs", [1, 2])
 @pytest.mark.parametrize("cut_at", [None, 23])
-def test_same_samples_as_dict_replay_buffer(n_envs: int, cut_at: int | None) -> None:
+@pytest.mark.parametrize("storage", ["host", "device"])  # "device" forced on the CPU: the GPU-resident code path
+def test_same_samples_as_dict_replay_buffer(n_envs: int, cut_at: int | None, storage: str) -> None:
     # 20 slots per env, 75 steps: the circular storage wraps around several times
-    ours, ref = make_buffers(20 * n_envs, n_envs, min_episode_length=1)
+    ours, ref = make_buffers(20 * n_envs, n_envs, min_episode_length=1, storage=storage)
+    assert ours.storage == storage
     stream = fake_stream(75, n_envs, cut_at=cut_at)
     for step, transition in enumerate(stream):
         fill((ours, ref), iter([transition]))
@@ -177,8 +179,9 @@ def test_overwritten_frames_are_never_sampled(monkeypatch: pytest.MonkeyPatch) -
     assert np.concatenate(drawn).all()
 
 
-def test_save_load_and_continue(tmp_path: Any) -> None:
-    ours, ref = make_buffers(40, 2, min_episode_length=1)
+@pytest.mark.parametrize("storage", ["host", "device"])
+def test_save_load_and_continue(tmp_path: Any, storage: str) -> None:
+    ours, ref = make_buffers(40, 2, min_episode_length=1, storage=storage)
     stream = fake_stream(110, 2)
     fill((ours, ref), (next(stream) for _ in range(11)))  # not full yet: pickles only what is written
     save_to_pkl(tmp_path / "partial", ours)
@@ -194,8 +197,34 @@ def test_save_load_and_continue(tmp_path: Any) -> None:
     fill((loaded, ref), stream)
     assert_same_as_reference(loaded, ref)
     assert loaded.sample(32).observations["image"].shape == (32, K * C, HW, HW)
+    assert loaded.storage == storage and (loaded._device_arrays is not None) == (storage == "device")
     # No copy of next_obs images, no repeated frames in the pickle of a full buffer (10 kB: spaces, pickle framing)
     assert len(pickle.dumps(loaded)) < replay_buffer_nbytes(loaded) + 10_000
+
+
+def test_device_storage_draws_valid_transitions_and_auto_keeps_cpu_on_the_host() -> None:
+    ours, ref = make_buffers(40, 2, storage="device")  # short episodes: some of the oldest transitions are invalid
+    fill((ours, ref), fake_stream(75, 2))
+    th.manual_seed(0)
+    batch = ours.sample(512)
+    host = ours.storage
+    ours.storage = "host"  # the same buffer, gathered from its numpy arrays
+    for row in range(0, 512, 37):  # every drawn transition is a valid one, equal to the host path's gather
+        image = batch.observations["image"][row]
+        matches = [
+            (b, e)
+            for b in range(ours.buffer_size)
+            for e in range(2)
+            if ours.valid_mask(np.array([b]), np.array([e]))[0]
+            and th.equal(ours._get_samples(np.array([b]), env_indices=np.array([e])).observations["image"][0], image)
+        ]
+        assert len(matches) == 1
+    ours.storage = host
+    assert all(value.device.type == "cpu" for value in batch.observations.values())
+    auto, _ = make_buffers(40, 2)
+    assert auto.storage == "host"  # not CUDA: numpy and one copy per batch
+    with pytest.raises(ValueError, match="storage must be one of"):
+        make_buffers(40, 2, storage="gpu")
 
 
 def test_layout_mismatch_is_an_error() -> None:

@@ -556,6 +556,24 @@ def test_gl_backend_selection(monkeypatch: pytest.MonkeyPatch) -> None:
         rendering.select_backend(lambda backend: (False, "no display"))
 
 
+def test_a_software_renderer_on_a_cuda_machine_is_named_once(monkeypatch: pytest.MonkeyPatch) -> None:
+    env = gym.make("sb3_mib/HurdleWalkerWalk-v0", image_size=32, render_quality="fast")
+    physics = env.unwrapped.physics
+    renderer = rendering.gl_renderer(physics)
+    assert renderer.strip()  # the GL implementation's name, e.g. "llvmpipe (LLVM 15.0.7, 256 bits)"
+    monkeypatch.setattr(rendering, "_renderer_checked", False)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        assert rendering.warn_if_software_renderer(physics, cuda_available=lambda: False) is None  # no GPU: nothing to say
+        if not any(name in renderer.lower() for name in rendering.SOFTWARE_RENDERERS):  # a GPU's EGL: silent too
+            assert rendering.warn_if_software_renderer(physics, cuda_available=lambda: True) is None
+            return
+    with pytest.warns(UserWarning, match=r"software renderer .* MUJOCO_EGL_DEVICE_ID"):
+        assert rendering.warn_if_software_renderer(physics, cuda_available=lambda: True) == renderer
+    assert rendering.warn_if_software_renderer(physics, cuda_available=lambda: True) is None  # once per process
+    env.close()
+
+
 # --- checkers ----------------------------------------------------------------------------------------------------------
 
 

@@ -25,7 +25,13 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
-from sb3_mib.envs.rendering import RENDER_QUALITIES, apply_render_quality, disable_multisampling, ensure_gl_backend
+from sb3_mib.envs.rendering import (
+    RENDER_QUALITIES,
+    apply_render_quality,
+    disable_multisampling,
+    ensure_gl_backend,
+    warn_if_software_renderer,
+)
 
 ensure_gl_backend()
 
@@ -215,6 +221,7 @@ class EgocentricEnv(DmControlCompatibilityV0):
         if render_quality == "fast":
             disable_multisampling(physics)
         self.camera = engine.Camera(physics, height=image_size, width=image_size, camera_id=spec.camera)
+        warn_if_software_renderer(physics)  # the Camera made the GL context
         apply_render_quality(self.camera, render_quality)
         for group in spec.geom_groups_on:
             self.camera.option.geomgroup[group] = 1

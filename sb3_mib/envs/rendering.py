@@ -29,6 +29,7 @@ from __future__ import annotations
 import os
 import subprocess
 import sys
+import warnings
 from collections.abc import Callable
 from typing import Any
 
@@ -41,6 +42,10 @@ _CANDIDATES = ("egl", "osmesa", "glfw")
 _PROBE = "import mujoco; ctx = mujoco.GLContext(16, 16); ctx.make_current(); ctx.free()"
 
 _chosen: str | None = None
+
+# GL_RENDERER strings of CPU rasterisers (Mesa's llvmpipe, softpipe and swrast, Microsoft's, ...).
+SOFTWARE_RENDERERS = ("llvmpipe", "softpipe", "swrast", "software rasterizer")
+_renderer_checked = False
 
 
 class GLBackendError(RuntimeError):
@@ -110,6 +115,54 @@ def select_backend(probe: Callable[[str], tuple[bool, str]] = _probe, candidates
         + "\nFix: install Mesa's EGL (`apt-get install libegl1 libgl1-mesa-dri`, software rendering works without a GPU)"
         " or OSMesa (`apt-get install libosmesa6`), or set MUJOCO_GL=egl|osmesa|glfw to a backend that works here."
     )
+
+
+def gl_renderer(physics: Any) -> str:
+    """The ``GL_RENDERER`` string of ``physics``'s offscreen context (e.g. ``"llvmpipe (LLVM 15.0.7, 256 bits)"``).
+
+    :param physics: a dm_control ``Physics`` whose GL context exists (after its first ``Camera``).
+    """
+    from OpenGL import GL
+
+    with physics.contexts.gl.make_current() as context:
+        name = context.call(GL.glGetString, GL.GL_RENDERER)
+    return name.decode(errors="replace") if isinstance(name, bytes) else str(name)
+
+
+def _cuda_available() -> bool:
+    # torch when the process has imported it (SB3 has); else the NVIDIA driver's presence, without importing torch.
+    torch = sys.modules.get("torch")
+    if torch is not None:
+        return bool(torch.cuda.is_available())
+    return os.path.exists("/proc/driver/nvidia/version")
+
+
+def warn_if_software_renderer(physics: Any, cuda_available: Callable[[], bool] = _cuda_available) -> str | None:
+    """Warn once per process when a GPU is there but MuJoCo renders on the CPU (Mesa's llvmpipe or softpipe).
+
+    On a GPU machine a software renderer costs hundreds of times the GPU's EGL per frame (about 268 ms
+    against 0.67 ms at 256x256, SPEC section 6), and rendering becomes the whole cost of an agent step.
+
+    :param physics: a dm_control ``Physics`` whose GL context exists
+    :param cuda_available: whether CUDA is available (a parameter so that tests can say yes)
+    :return: the renderer's name when a warning was given, else None
+    """
+    global _renderer_checked
+    if _renderer_checked or not cuda_available():
+        return None
+    _renderer_checked = True
+    renderer = gl_renderer(physics)
+    if not any(name in renderer.lower() for name in SOFTWARE_RENDERERS):
+        return None
+    warnings.warn(
+        f"CUDA is available, but MuJoCo renders with the software renderer {renderer!r} (MUJOCO_GL="
+        f"{os.environ.get('MUJOCO_GL', '')}): hundreds of times slower per frame than the GPU's EGL. Use the NVIDIA "
+        "EGL driver (the libEGL_nvidia that ships with the driver, e.g. apt-get install libnvidia-gl-<version>), "
+        "keep MUJOCO_GL=egl and pick the GPU with MUJOCO_EGL_DEVICE_ID=<index> (one per SubprocVecEnv worker if "
+        "you like).",
+        stacklevel=2,
+    )
+    return renderer
 
 
 def apply_render_quality(camera: Any, quality: str) -> None:
