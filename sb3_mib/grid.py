@@ -159,8 +159,11 @@ class ZeroShot:
         return make_conditions(self.noise_stds, self.background)
 
     def key(self) -> dict[str, Any]:
-        """What makes two zero-shot evaluations the same, as JSON reads it back."""
-        return json.loads(json.dumps(dataclasses.asdict(self)))
+        """What makes two zero-shot evaluations the same, as JSON reads it back (not ``table_std``: the tables'
+        choice among the levels measured)."""
+        key = dataclasses.asdict(self)
+        del key["table_std"]
+        return json.loads(json.dumps(key))
 
     @property
     def table_condition(self) -> str:
@@ -188,7 +191,8 @@ def load_final_model(spec: RunSpec, path: Path) -> Any:
     algorithm, _ = contender_kwargs(spec.method)
     # The schedules are not needed to act, and a pickled lambda may not load in another Python.
     custom_objects = {"learning_rate": 0.0, "lr_schedule": lambda _: 0.0}
-    return algorithm.load(path, device=spec.device, custom_objects=custom_objects)  # type: ignore[attr-defined]
+    # buffer_size=1: acting needs no replay buffer, and the saved size (100K) would allocate one (as rl_zoo3.enjoy)
+    return algorithm.load(path, device=spec.device, custom_objects=custom_objects, buffer_size=1)  # type: ignore[attr-defined]
 
 
 class EvalFromStart(EvalCallback):
@@ -381,7 +385,12 @@ def run_one(
     eval_env.close()
     extra: dict[str, Any] = {}
     if zero_shot is not None:
-        extra["zero_shot"] = zero_shot_returns(model, spec, zero_shot)
+        try:
+            extra["zero_shot"] = zero_shot_returns(model, spec, zero_shot)
+        except Exception as error:  # the trained model must not be lost with it
+            # A worker may lack the video folder or a renderer: the result keeps its model, and run_grid evaluates
+            # the saved model zero-shot again in the driver.
+            extra["zero_shot_error"] = f"{type(error).__name__}: {error}"
     if return_model:
         buffer = io.BytesIO()
         model.save(buffer)
@@ -572,10 +581,14 @@ def run_grid(
             shutil.rmtree(checkpoint_path(spec), ignore_errors=True)  # only now: the result is safe on disk
         final = float(np.mean(result["returns"][-1]))
         log(f"done {spec.relative_path.parent}/{path.name}: final return {final:.1f}, {result['train_seconds']:.0f} s")
+        if zero_shot is not None and "zero_shot" not in result:
+            log(f"zero-shot evaluation failed in the run ({result.get('zero_shot_error')}); evaluating its saved model here")
+            to_evaluate.append(spec)
     for spec in to_evaluate:  # finished before zero-shot results were asked for: evaluate the saved model
         path = folder / spec.relative_path
         result = json.loads(path.read_text())
         result["zero_shot"] = zero_shot_returns(load_final_model(spec, model_path(spec)), spec, zero_shot)  # type: ignore[arg-type]
+        result.pop("zero_shot_error", None)
         _write_atomically(path, json.dumps(result, indent=1).encode())
         log(f"zero-shot {spec.relative_path.parent}/{path.name} from its saved model: {result['zero_shot']['seconds']:.0f} s")
     return [json.loads((folder / spec.relative_path).read_text()) for spec in specs]
@@ -730,18 +743,16 @@ def relative_returns(perturbed: Sequence[float], clean: Sequence[float]) -> list
 
 
 def _stats(values: Sequence[float], reps: int) -> dict[str, Any]:
+    """Statistics across seeds of the defined values (a ratio is NaN for a seed whose clean score is not positive);
+    ``n`` counts the seeds they cover, ``values`` keeps them all."""
     array = np.asarray(values, dtype=np.float64)
-    if len(array) == 0 or np.isnan(array).any():
-        return {"values": [float(v) for v in array], "mean": math.nan, "se": math.nan, "iqm": math.nan, "ci": [math.nan] * 2}
-    se = float(array.std(ddof=1) / math.sqrt(len(array))) if len(array) > 1 else math.nan
-    low, high = stratified_bootstrap_ci(array, reps=reps)
-    return {
-        "values": array.tolist(),
-        "mean": float(array.mean()),
-        "se": se,
-        "iqm": interquartile_mean(array),
-        "ci": [low, high],
-    }
+    finite = array[np.isfinite(array)]
+    stats: dict[str, Any] = {"values": [float(v) for v in array], "n": len(finite)}
+    if len(finite) == 0:
+        return {**stats, "mean": math.nan, "se": math.nan, "iqm": math.nan, "ci": [math.nan, math.nan]}
+    se = float(finite.std(ddof=1) / math.sqrt(len(finite))) if len(finite) > 1 else math.nan
+    low, high = stratified_bootstrap_ci(finite, reps=reps)
+    return {**stats, "mean": float(finite.mean()), "se": se, "iqm": interquartile_mean(finite), "ci": [low, high]}
 
 
 def robustness_summary(
@@ -776,23 +787,25 @@ def condition_label(condition: str) -> str:
     return condition.replace("_", " ")
 
 
-def _cell(stats: dict[str, Any], key: str) -> str:
+def _cell(stats: dict[str, Any], key: str, ratio: bool = False) -> str:
+    """``mean ± s.e.`` (``key="mean"``) or ``IQM [low, high]`` (``"iqm"``), ratios to 2 decimals; ``(n of N)`` when
+    some seeds have no value; ``-`` when none has."""
+    fmt = (lambda value: f"{value:.2f}") if ratio else _fmt
+    if math.isnan(stats["mean"]):
+        return "-"
     if key == "iqm":
-        return "-" if math.isnan(stats["iqm"]) else f"{_fmt(stats['iqm'])} [{_fmt(stats['ci'][0])}, {_fmt(stats['ci'][1])}]"
-    if math.isnan(stats["mean"]):
-        return "-"
-    return _fmt(stats["mean"]) if math.isnan(stats["se"]) else f"{_fmt(stats['mean'])} ± {_fmt(stats['se'])}"
-
-
-def _ratio(stats: dict[str, Any]) -> str:
-    if math.isnan(stats["mean"]):
-        return "-"
-    return f"{stats['mean']:.2f}" if math.isnan(stats["se"]) else f"{stats['mean']:.2f} ± {stats['se']:.2f}"
+        text = f"{fmt(stats['iqm'])} [{fmt(stats['ci'][0])}, {fmt(stats['ci'][1])}]"
+    else:
+        text = fmt(stats["mean"]) if math.isnan(stats["se"]) else f"{fmt(stats['mean'])} ± {fmt(stats['se'])}"
+    missing = len(stats["values"]) - stats["n"]
+    return f"{text} ({stats['n']} of {len(stats['values'])} seeds)" if missing else text
 
 
 def robustness_table(summary: dict[str, dict[str, dict[str, dict[str, Any]]]], conditions: Sequence[str]) -> str:
-    """Two Markdown tables of :func:`robustness_summary`: mean ± s.e. across seeds with each perturbed condition's
-    relative return (perturbed / clean, mean ± s.e. of the seeds' ratios), then the IQMs with their 95% CIs."""
+    """Two Markdown tables of :func:`robustness_summary`, one row per task and method: mean ± s.e. across seeds of
+    each condition and of each perturbed condition's relative return (perturbed / clean, the seeds' ratios), then the
+    same columns as IQMs with their 95% stratified-bootstrap CIs. A ratio a seed lacks (clean score not positive) is
+    left out, and the cell says over how many seeds it is."""
     perturbed = [c for c in conditions if c != CLEAN]
     header = [
         "task",
@@ -801,13 +814,14 @@ def robustness_table(summary: dict[str, dict[str, dict[str, dict[str, Any]]]], c
         *(f"relative, {condition_label(c)}" for c in perturbed),
     ]
     means = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
-    iqms = ["| " + " | ".join(header[: 2 + len(conditions)]) + " |", "|" + "---|" * (2 + len(conditions))]
+    iqms = list(means)
     for task, by_method in summary.items():
         for method, cells in by_method.items():
             row = [task.removeprefix("sb3_mib/"), _label(method)]
-            means.append("| " + " | ".join([*row, *(_cell(cells[c], "mean") for c in conditions),
-                                            *(_ratio(cells[c]["relative"]) for c in perturbed)]) + " |")  # fmt: skip
-            iqms.append("| " + " | ".join([*row, *(_cell(cells[c], "iqm") for c in conditions)]) + " |")
+            for lines, key in ((means, "mean"), (iqms, "iqm")):
+                values = [_cell(cells[c], key) for c in conditions]
+                values += [_cell(cells[c]["relative"], key, ratio=True) for c in perturbed]
+                lines.append("| " + " | ".join([*row, *values]) + " |")
     return (
         "\n".join(means) + "\n\nIQM across seeds, with its 95% stratified-bootstrap confidence interval:\n\n" + "\n".join(iqms)
     )
@@ -839,6 +853,7 @@ def plot_robustness(
         output = Path(folder) / f"robustness_{env_folder_name(task).removeprefix('sb3_mib-')}.png"
         title = f"{task.removeprefix('sb3_mib/')} ({f'{label}, ' if label else ''}{zero_shot.episodes} episodes, zero-shot)"
         panels = {"return": absolute, "relative return (perturbed / clean)": relative}
-        plot(panels, title, output, xlabel="proprio white-noise std", ylabels={"relative return (perturbed / clean)": "ratio"})
+        ylabels = {"relative return (perturbed / clean)": "ratio"}
+        plot(panels, title, output, xlabel="proprio white-noise std", ylabels=ylabels, markers=True)
         written.append(output)
     return written

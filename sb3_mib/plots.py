@@ -169,12 +169,14 @@ def plot(
     references: dict[str, float] | None = None,
     xlabel: str = "environment steps",
     ylabels: dict[str, str] | None = None,
+    markers: bool = False,
 ) -> dict[str, dict[str, dict[str, Any]]]:
     """Draw one panel per key of ``panels`` (mean line and 95% band per method) and save the PNG.
 
     :param references: label -> a return drawn as a dashed horizontal line on every panel (a random policy's)
     :param xlabel: the x axis of every panel
     :param ylabels: panel -> its y axis (default: episode return)
+    :param markers: mark each x of the data (a few measured levels rather than a curve)
 
     :return: panel -> method -> :func:`mean_and_ci` output.
     """
@@ -190,8 +192,7 @@ def plot(
             band = mean_and_ci(curves, reps=reps)
             stats.setdefault(panel, {})[label] = band
             seeds = f"{band['n_runs']} seed{'s' if band['n_runs'] > 1 else ''}"
-            marker = "o" if len(band["x"]) <= 12 else None  # a few measured points (noise levels) are shown as such
-            (line,) = ax.plot(band["x"], band["mean"], marker=marker, label=f"{label} ({seeds})")
+            (line,) = ax.plot(band["x"], band["mean"], marker="o" if markers else None, label=f"{label} ({seeds})")
             ax.fill_between(band["x"], band["low"], band["high"], color=line.get_color(), alpha=0.25, linewidth=0)
         for name, value in (references or {}).items():
             ax.axhline(value, color="gray", linestyle="--", linewidth=1, label=name)

@@ -128,7 +128,7 @@ def test_grid_on_local_ray_matches_the_local_runs(local_grid: Path, tmp_path: Pa
 def test_every_run_is_evaluated_zero_shot_and_reported(local_grid: Path):
     for path in result_files(local_grid):
         zero_shot = json.loads(path.read_text())["zero_shot"]
-        assert zero_shot["key"] == {**dataclasses.asdict(ZeroShot()), "noise_stds": [0.05, 0.1, 0.2, 0.4], "episodes": 2}
+        assert zero_shot["key"] == {"noise_stds": [0.05, 0.1, 0.2, 0.4], "background": "noise", "episodes": 2, "seed": 20_000}
         assert list(zero_shot["returns"]) == CONDITIONS
         assert all(len(returns) == 2 for returns in zero_shot["returns"].values())
         assert path.with_suffix(".zip").is_file()  # the final model, kept for later evaluations
@@ -207,6 +207,16 @@ def test_robustness_tables_and_relative_returns_by_hand(tmp_path: Path):
     lines = robustness_table(summary, conditions).splitlines()
     assert lines[2] == "| HurdleWalkerWalk-v0 | MIB | 150 ± 50.0 | 100 ± 20.0 | 125 ± 75.0 | 0.70 ± 0.10 | 0.75 ± 0.25 |"
     assert lines[3] == "| HurdleWalkerWalk-v0 | Vanilla SAC | 50.0 | 45.0 | 0.0 | 0.90 | 0.00 |"
+    iqm_rows = [line for line in lines[4:] if line.startswith("| HurdleWalkerWalk-v0 | MIB |")]
+    assert iqm_rows[0].startswith("| HurdleWalkerWalk-v0 | MIB | 150 [100, 200] |")  # IQM of 2 seeds: their mean
+    assert iqm_rows[0].endswith("| 0.70 [0.60, 0.80] | 0.75 [0.50, 1.00] |")  # the ratios' IQMs too
+
+    # A seed that scores nothing clean has no ratio: the cell is over the other seeds, and says so.
+    with_zero = [*results, zero_shot_result("vanilla_sac", 1, {"clean": 0.0, noise: 3.0, backgrounds: 1.0})]
+    cells = robustness_summary(with_zero, ["vanilla_sac"], conditions, reps=200)[TASK]["vanilla_sac"]
+    assert cells[noise]["relative"]["n"] == 1 and cells[noise]["relative"]["mean"] == pytest.approx(0.9)
+    row = robustness_table({TASK: {"vanilla_sac": cells}}, conditions).splitlines()[2]
+    assert row.endswith("| 0.90 (1 of 2 seeds) | 0.00 (1 of 2 seeds) |")
 
     # Table 3 appears when the grid holds MIB's ablations; its columns are without and with noise.
     results.append(zero_shot_result("mib_non_kl", 0, {"clean": 10.0, noise: 5.0, backgrounds: 1.0}))
@@ -357,6 +367,24 @@ def test_cpu_small_overrides_build_every_method_with_256_unit_layers(method):
     model = make(method, TinyMultimodalEnv(), **spec.overrides)
     widths = {m.out_features for m in model.policy.modules() if isinstance(m, nn.Linear)}
     assert 256 in widths and max(widths) == 256 and model.batch_size == 64
+
+
+def test_a_zero_shot_failure_in_a_run_keeps_the_trained_model_and_is_evaluated_again(tmp_path: Path, monkeypatch):
+    real_zero_shot = grid.zero_shot_returns
+    calls = []
+
+    def fails_in_the_run(*args):
+        calls.append(args[1])
+        if len(calls) == 1:  # as a Ray worker without the driver's video folder
+            raise FileNotFoundError("video folder '/data/videos' does not exist")
+        return real_zero_shot(*args)
+
+    monkeypatch.setattr(grid, "zero_shot_returns", fails_in_the_run)
+    logs = []
+    (result,) = run_grid([TINY_SPEC], tmp_path, zero_shot=ZeroShot(noise_stds=(0.1,), episodes=1), log=logs.append)
+    assert len(calls) == 2 and any("zero-shot evaluation failed in the run (FileNotFoundError" in line for line in logs)
+    assert list(result["zero_shot"]["returns"]) == ["clean", "white_noise_0.1", "natural_backgrounds"]
+    assert "zero_shot_error" not in result and (tmp_path / TINY_SPEC.relative_path).with_suffix(".zip").is_file()
 
 
 def test_grid_settles_stale_checkpoints_before_any_run_and_overwrite_drops_them(tmp_path: Path, monkeypatch):

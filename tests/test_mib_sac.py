@@ -272,3 +272,16 @@ def test_training_metrics_stay_on_the_device_until_the_logger_is_read():
     values = model.logger.name_to_value  # reading the model's logger records the means since they were last read
     assert {name: values[f"train/{name}"] for name in expected} == pytest.approx(expected, rel=1e-6)
     assert not model._metric_sums
+
+
+def test_learn_reads_the_device_metrics_only_when_the_logger_is_used(monkeypatch):
+    model = filled(make_model())
+    reads = []
+    record_metrics = model._record_metrics
+    monkeypatch.setattr(model, "_record_metrics", lambda: reads.append(dict(model._metric_counts)) or record_metrics())
+    model.learn(60, reset_num_timesteps=False, log_interval=100)  # 60 train() calls, no log dump
+    assert not any(reads)  # no train() call read (and waited for) the metrics of the one before
+    values = model.logger.name_to_value
+    assert reads[-1] == {"critic_loss": 60, "kl": 60, "info_nce": 60, "mib_loss": 60, "info_nce_accuracy": 60,
+                         "actor_loss": 30, "ent_coef": 30, "ent_coef_loss": 30}  # fmt: skip
+    assert np.isfinite(values["train/kl"]) and values["train/learning_rate"] == model.learning_rate

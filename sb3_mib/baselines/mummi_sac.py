@@ -11,7 +11,8 @@ MuMMI's representation, as in its official code (``mummi.py``, ``models.py``), w
           h[b, l] = -|| g(s_{t+1})[b] - mu_m(o_{t+1})[l] ||^2, the B - 1 other next observations as negatives
 
 SAC's actor and critic take j_t; the critic loss and L train the encoders and the experts (L, with P and g, by its
-own Adam at MIB's rate 1e-4); the actor sees j_t detached. Random shift (pad 4) as in MIB's pipeline; the keys are
+own Adam at MIB's rate 1e-4); the actor loss trains no encoder parameter (it reads j_t detached, or its own copy
+of the encoder above the tied convs with ``actor_encoder="sac_ae"``). Random shift (pad 4) as in MIB's pipeline; the keys are
 the online experts on the first of the K shifted copies of o_{t+1} that the TD target reads.
 
 Why this task. MuMMI contrasts g(latent state) with the experts of the step the state describes. That state is its

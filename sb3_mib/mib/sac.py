@@ -26,12 +26,13 @@ from stable_baselines3.common.noise import ActionNoise
 from stable_baselines3.common.policies import BasePolicy
 from stable_baselines3.common.preprocessing import preprocess_obs
 from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, Schedule
+from stable_baselines3.common.utils import update_learning_rate
 from stable_baselines3.sac.policies import SACPolicy
 
 from sb3_mib import losses
 from sb3_mib.augment import random_shift
 from sb3_mib.buffers import FrameStackReplayBuffer
-from sb3_mib.mib.policies import MIBPolicy, SharedEncoderPolicy, building_for_mib
+from sb3_mib.mib.policies import MIBPolicy, building_for_mib
 
 SelfSAC = TypeVar("SelfSAC", bound="SAC")
 
@@ -60,7 +61,8 @@ class SAC(SB3SAC):
 
     policy_aliases: ClassVar[dict[str, type[BasePolicy]]] = {**SB3SAC.policy_aliases, "MIBPolicy": MIBPolicy}
     policy: MIBPolicy  # type: ignore[assignment]
-    # Policies for which the frame-once replay buffer is the default (subclasses name their own).
+    # The policies this class's own train() trains (subclasses name their own): the frame-once replay buffer is their
+    # default, and their step intervals count gradient steps across train() calls.
     frame_once_policies: ClassVar[tuple[type[BasePolicy], ...]] = (MIBPolicy,)
     mib_optimizer: th.optim.Adam | None
     # Views of the policy's parameters, rebuilt by _setup_model: what each optimizer steps and each EMA moves.
@@ -154,10 +156,11 @@ class SAC(SB3SAC):
             device=device,
             _init_setup_model=False,
         )
-        counts_across_calls = issubclass(self.policy_class, SharedEncoderPolicy)
+        # This class's own train() (which counts across calls) runs for its policies; SB3's runs for the others.
+        counts_across_calls = issubclass(self.policy_class, self.frame_once_policies)
         if target_update_interval is None:
             self.target_update_interval = 2 if counts_across_calls else 1
-        elif target_update_interval > 1 and not counts_across_calls and self.gradient_steps < target_update_interval:
+        elif not counts_across_calls and 0 < self.gradient_steps < target_update_interval:
             warnings.warn(
                 f"target_update_interval={target_update_interval} with {self.policy_class.__name__}: SB3's train() counts "
                 f"it within each call of gradient_steps={self.gradient_steps}, so targets update at every call. "
@@ -337,6 +340,13 @@ class SAC(SB3SAC):
         self._metric_sums, self._metric_counts = {}, {}
         for name, value in zip(names, means, strict=True):
             self._logger.record(f"train/{name}", float(value))
+
+    def _update_learning_rate(self, optimizers: list[th.optim.Optimizer] | th.optim.Optimizer) -> None:
+        # SB3's, through _logger: reading the logger property at every train() would read the pending metrics.
+        learning_rate = self.lr_schedule(self._current_progress_remaining)
+        self._logger.record("train/learning_rate", learning_rate)
+        for optimizer in optimizers if isinstance(optimizers, list) else [optimizers]:
+            update_learning_rate(optimizer, learning_rate)
 
     @property
     def logger(self) -> Logger:
