@@ -130,6 +130,20 @@ def test_zoo_train_saves_model_config_and_logs(zoo_run: Path):
     assert {"train/kl", "train/info_nce", "train/mib_loss", "train/info_nce_accuracy"} <= set(header)
 
 
+def test_zoo_collects_with_subprocess_envs_at_one_gradient_step_per_transition(tmp_path: Path):
+    import sb3_mib
+
+    logs = tmp_path / "logs"
+    # n_envs and gradient_steps extend -params, the last option of zoo_train_args.
+    args = [*zoo_train_args(logs, 80), "n_envs:2", "gradient_steps:-1", "--vec-env", "subproc"]
+    result = run_python("-c", HOOKED, "rl_zoo3.train", *args)
+    assert result.returncode == 0, result.stderr[-3000:]
+    model = sb3_mib.SAC.load(logs / "mib_sac" / f"{ENV_DIR}_1" / f"{ENV_DIR}.zip", buffer_size=1)
+    assert model.n_envs == 2 and model.gradient_steps == -1
+    # 80 transitions, 50 of them random: each of the two workers rendered its own env, one update per transition.
+    assert model.num_timesteps == 80 and model._n_updates == 80 - 50
+
+
 def test_kl_and_info_nce_reach_tensorboard(zoo_run: Path):
     from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 

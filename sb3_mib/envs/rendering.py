@@ -130,11 +130,15 @@ def gl_renderer(physics: Any) -> str:
 
 
 def _cuda_available() -> bool:
-    # torch when the process has imported it (SB3 has); else the NVIDIA driver's presence, without importing torch.
+    # The NVIDIA driver's presence, or torch's answer when the process has imported it (SB3 has). Never an error:
+    # a worker forked from a process that already uses CUDA must not touch CUDA to decide whether to warn.
+    if os.path.exists("/proc/driver/nvidia/version"):
+        return True
     torch = sys.modules.get("torch")
-    if torch is not None:
-        return bool(torch.cuda.is_available())
-    return os.path.exists("/proc/driver/nvidia/version")
+    try:
+        return torch is not None and bool(torch.cuda.is_available())
+    except Exception:  # a bad fork, a broken driver: no warning, rendering goes on
+        return False
 
 
 def warn_if_software_renderer(physics: Any, cuda_available: Callable[[], bool] = _cuda_available) -> str | None:
