@@ -5,6 +5,7 @@ from __future__ import annotations
 import gymnasium as gym
 import numpy as np
 import pytest
+import torch as th
 from gymnasium import spaces
 
 
@@ -81,3 +82,42 @@ TINY_POLICY_KWARGS = {
     "projection_hidden_dim": 32,
     "features_extractor_kwargs": {"features_dim": 16, "latent_dim": 8, "vector_hidden_dim": 32, "fusion_hidden_dim": 32},
 }
+
+# The baselines' tiny networks, by registry name (the concatenation baselines share the first).
+TINY_CONCAT_POLICY_KWARGS = {
+    "net_arch": [32, 32],
+    "features_extractor_kwargs": {"encoder_feature_dim": 8, "vector_hidden_dim": 32},
+}
+TINY_BASELINE_POLICY_KWARGS = {
+    "db_sac": {**TINY_CONCAT_POLICY_KWARGS, "latent_dim": 8, "db_hidden_dim": 32, "projection_dim": 8},
+    "mummi_sac": {
+        "net_arch": [32, 32],
+        "features_extractor_kwargs": {
+            "encoder_feature_dim": 8,
+            "vector_hidden_dim": 32,
+            "latent_dim": 8,
+            "expert_hidden_dim": 32,
+        },
+    },
+}
+
+
+def tiny_policy_kwargs(name: str) -> dict:
+    """Tiny policy_kwargs for any contender of the registry (a fresh copy)."""
+    import copy
+
+    from sb3_mib.baselines import CONTENDERS
+    from sb3_mib.mib.sac import SAC
+
+    if CONTENDERS[name].algorithm is SAC:
+        return copy.deepcopy(TINY_POLICY_KWARGS)
+    return copy.deepcopy(TINY_BASELINE_POLICY_KWARGS.get(name, TINY_CONCAT_POLICY_KWARGS))
+
+
+@pytest.fixture
+def one_torch_thread():
+    """Tiny networks gain nothing from a second thread, and lose a lot when the CPU is shared (oversubscription)."""
+    threads = th.get_num_threads()
+    th.set_num_threads(1)
+    yield
+    th.set_num_threads(threads)

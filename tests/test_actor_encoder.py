@@ -13,28 +13,15 @@ import numpy as np
 import pytest
 import stable_baselines3
 import torch as th
-from conftest import TINY_POLICY_KWARGS, TinyMultimodalEnv
+from conftest import TINY_POLICY_KWARGS, TinyMultimodalEnv, tiny_policy_kwargs
 from test_zoo import ENV_ID, HOOKED, TINY_POLICY, run_python, zoo_train_args
 
 from sb3_mib import SAC, MIBPolicy
-from sb3_mib.baselines import CONTENDERS, make
+from sb3_mib.baselines import make
 from sb3_mib.encoders import ConvEncoder
 
 BATCH = 32
 METHODS = ["mib", "mib_non_loss", "vanilla_sac", "drq_sac", "db_sac", "mummi_sac"]
-TINY_BASELINE = {"net_arch": [32, 32], "features_extractor_kwargs": {"encoder_feature_dim": 8, "vector_hidden_dim": 32}}
-TINY = {
-    "db_sac": {**TINY_BASELINE, "latent_dim": 8, "db_hidden_dim": 32, "projection_dim": 8},
-    "mummi_sac": {
-        "net_arch": [32, 32],
-        "features_extractor_kwargs": {
-            "encoder_feature_dim": 8,
-            "vector_hidden_dim": 32,
-            "latent_dim": 8,
-            "expert_hidden_dim": 32,
-        },
-    },
-}
 
 
 class NoisyImageEnv(TinyMultimodalEnv):
@@ -45,7 +32,7 @@ class NoisyImageEnv(TinyMultimodalEnv):
 
 
 def make_tiny(name: str, actor_encoder: str | None = None, learning_starts: int = 100, **kwargs):
-    policy_kwargs = copy.deepcopy(TINY_POLICY_KWARGS if CONTENDERS[name].algorithm is SAC else TINY.get(name, TINY_BASELINE))
+    policy_kwargs = tiny_policy_kwargs(name)
     if actor_encoder is not None:
         policy_kwargs["actor_encoder"] = actor_encoder
     env = kwargs.pop("env", None) or NoisyImageEnv()

@@ -2,13 +2,11 @@
 
 from __future__ import annotations
 
-import copy
-
 import numpy as np
 import pytest
 import torch as th
 import yaml
-from conftest import TINY_POLICY_KWARGS, TinyMultimodalEnv
+from conftest import TinyMultimodalEnv, tiny_policy_kwargs
 
 from sb3_mib import SAC
 from sb3_mib.baselines import (
@@ -33,38 +31,7 @@ from sb3_mib.buffers import FrameStackReplayBuffer
 BATCH = 32
 BASELINES = ["vanilla_sac", "drq_sac", "db_sac", "mummi_sac"]
 CONCAT_BASELINES = ["vanilla_sac", "drq_sac", "db_sac"]
-TINY_CONCAT_POLICY_KWARGS = {
-    "net_arch": [32, 32],
-    "features_extractor_kwargs": {"encoder_feature_dim": 8, "vector_hidden_dim": 32},
-}
-
-
-@pytest.fixture(autouse=True)
-def one_thread():
-    threads = th.get_num_threads()
-    th.set_num_threads(1)
-    yield
-    th.set_num_threads(threads)
-
-
-TINY_BASELINE_POLICY_KWARGS = {
-    "db_sac": {**TINY_CONCAT_POLICY_KWARGS, "latent_dim": 8, "db_hidden_dim": 32, "projection_dim": 8},
-    "mummi_sac": {
-        "net_arch": [32, 32],
-        "features_extractor_kwargs": {
-            "encoder_feature_dim": 8,
-            "vector_hidden_dim": 32,
-            "latent_dim": 8,
-            "expert_hidden_dim": 32,
-        },
-    },
-}
-
-
-def tiny_policy_kwargs(name: str) -> dict:
-    if CONTENDERS[name].algorithm is SAC:
-        return copy.deepcopy(TINY_POLICY_KWARGS)
-    return copy.deepcopy(TINY_BASELINE_POLICY_KWARGS.get(name, TINY_CONCAT_POLICY_KWARGS))
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 class NoisyImageEnv(TinyMultimodalEnv):

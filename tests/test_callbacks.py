@@ -8,7 +8,6 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-import torch as th
 from conftest import TINY_POLICY_KWARGS
 from stable_baselines3.common.env_util import make_vec_env
 from stable_baselines3.common.logger import configure
@@ -21,13 +20,7 @@ ENV_ID = "sb3_mib/HurdleWalkerWalk-v0"
 ENV_KWARGS = {"image_size": 32, "render_quality": "fast", "max_episode_steps": 10}
 
 
-@pytest.fixture(autouse=True)
-def one_torch_thread():
-    # Tiny networks gain nothing from a second thread, and lose a lot when the CPU is shared (oversubscription).
-    threads = th.get_num_threads()
-    th.set_num_threads(1)
-    yield
-    th.set_num_threads(threads)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 def tiny_model(monitor_dir: str | None = None) -> sb3_mib.SAC:

@@ -22,12 +22,7 @@ TINY_MUMMI_POLICY_KWARGS = {
 }
 
 
-@pytest.fixture(autouse=True)
-def one_thread():
-    threads = th.get_num_threads()
-    th.set_num_threads(1)
-    yield
-    th.set_num_threads(threads)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 def make_mummi(learning_starts: int = 300, **kwargs) -> MuMMISAC:

@@ -2,11 +2,10 @@
 
 from __future__ import annotations
 
-import copy
 import functools
 
 import pytest
-from conftest import TINY_POLICY_KWARGS, TinyMultimodalEnv
+from conftest import TinyMultimodalEnv, tiny_policy_kwargs
 from stable_baselines3.common.buffers import DictReplayBuffer
 from stable_baselines3.common.envs import SimpleMultiObsEnv
 from stable_baselines3.common.vec_env import SubprocVecEnv
@@ -17,14 +16,13 @@ from sb3_mib.buffers import FrameStackReplayBuffer
 
 N_ENVS = 2
 START = "fork"  # seconds instead of a fresh interpreter per worker; these envs hold no GL context to inherit
-TINY_CONCAT = {"net_arch": [32, 32], "features_extractor_kwargs": {"encoder_feature_dim": 8, "vector_hidden_dim": 32}}
 KEYS = {"image_keys": ("img",), "vector_keys": ("vec",)}
 # Continuous actions; its channel-last image reaches the policy channel-first through SB3's VecTransposeImage.
 MULTI_OBS_ENV = functools.partial(SimpleMultiObsEnv, discrete_actions=False)
 
 
 def build(name: str, env, keys: dict | None = None):
-    policy_kwargs = copy.deepcopy(TINY_POLICY_KWARGS if name == "mib" else TINY_CONCAT)
+    policy_kwargs = tiny_policy_kwargs(name)
     policy_kwargs.update(keys or {})
     # gradient_steps=-1: as many gradient steps as transitions collected (n_envs per step), the paper's ratio.
     return make(name, env, policy_kwargs=policy_kwargs, learning_starts=20, batch_size=16, gradient_steps=-1, seed=0)
