@@ -72,8 +72,6 @@ class RawLoop:
             physics.model.vis.quality.offsamples = 0  # before the first render creates the GL context
         self.overrides = FAST_FLAGS if quality == "fast" else None
         self.option = MjvOption()
-        for group in spec.geom_groups_on:
-            self.option.geomgroup[group] = 1
         self.size = image_size
         self.camera = (
             engine.Camera(physics, height=image_size, width=image_size, camera_id=spec.camera) if persistent_camera else None

@@ -302,17 +302,15 @@ def robustness_reports(
     if "mib" in methods and ablations:
         title = f"MIB's ablations with and without noise (the paper's Table 3), profile `{profile}`"
         reports["ablation"] = (title, ["mib", *ablations], [CLEAN, zero_shot.table_condition])
+    plots = plot_robustness(results, methods, out, zero_shot, profile)
+    figures = {"robustness": "".join(f"\n![robustness]({path.name})\n" for path in plots)}
+    noise = condition_label(zero_shot.table_condition)
     for name, (title, columns, conditions) in reports.items():
         summary = robustness_summary(results, columns, conditions)
         table = robustness_table(summary, conditions)
-        noise = condition_label(zero_shot.table_condition)
-        (out / f"{name}.md").write_text(f"# {title}\n\n{about} Noise column: {noise}.\n\n{table}\n")
+        (out / f"{name}.md").write_text(f"# {title}\n\n{about} Noise column: {noise}.\n\n{table}\n{figures.get(name, '')}")
         (out / f"{name}.json").write_text(json.dumps({"zero_shot": zero_shot.key(), "summary": summary}, indent=1))
         written[name] = summary
-    plots = plot_robustness(results, methods, out, zero_shot, profile)
-    (out / "robustness.md").write_text(
-        (out / "robustness.md").read_text() + "\n" + "".join(f"![robustness]({path.name})\n" for path in plots)
-    )
     return written
 
 

@@ -208,8 +208,8 @@ class FrameStackReplayBuffer(DictReplayBuffer):
         frame store's reserve for the first stacks of episodes (``k * (ceil(buffer_size / L) + 1)`` frames per env).
     :param storage: where ``sample`` draws its indices and gathers its batches. ``"host"``: numpy, then one copy of
         the batch to ``device`` (through pinned memory, without blocking, when ``device`` is CUDA). ``"device"``: a
-        copy of every array on ``device``, kept up to date by ``add`` (one frame and one row per env and step), so
-        that a batch is drawn and gathered there and nothing is copied from the host. ``"auto"`` (default):
+        copy of every array on ``device``, kept up to date by ``add`` (one copy per array and step), so that a batch
+        is drawn and gathered there: all the host sends is the ``n_envs`` counts of valid transitions. ``"auto"`` (default):
         ``"device"`` when ``device`` is CUDA and the arrays fit in its free memory with 4 GiB to spare, else
         ``"host"``. The numpy arrays stay the reference in every case (``add``'s checks, pickling).
     """
@@ -299,11 +299,14 @@ class FrameStackReplayBuffer(DictReplayBuffer):
         return self._device_arrays
 
     def _mirror_writes(self, pos: int, frame_slots: dict[str, list[np.ndarray]]) -> None:
-        """Copy what one ``add`` wrote (the frames at ``frame_slots``, per env, and the rows at ``pos``) to the device."""
+        """Copy what one ``add`` wrote (the frames at ``frame_slots``, per env, and the rows at ``pos``) to the device:
+        one copy per array, all envs at once."""
         mirror = self._mirror()
         for key, slots in frame_slots.items():
-            for env_idx, slot in enumerate(slots):
-                mirror[f"frames/{key}"][slot, env_idx] = th.as_tensor(self.frames[key][slot, env_idx]).to(self.device)
+            rows = np.concatenate(slots)
+            columns = np.repeat(np.arange(self.n_envs), [len(env_slots) for env_slots in slots])
+            index = (th.as_tensor(rows), th.as_tensor(columns))
+            mirror[f"frames/{key}"][index] = th.as_tensor(self.frames[key][rows, columns]).to(self.device)
         for name, array in self._host_arrays().items():
             if not name.startswith("frames/"):
                 mirror[name][pos] = th.as_tensor(array[pos]).to(self.device)
@@ -497,7 +500,7 @@ class FrameStackReplayBuffer(DictReplayBuffer):
 
     def to_torch(self, array: np.ndarray, copy: bool = True) -> th.Tensor:
         """A batch array on ``device``; to CUDA through pinned memory without blocking (the host storage's path)."""
-        if th.device(self.device).type == "cuda":
+        if self.device.type == "cuda":
             return th.from_numpy(np.ascontiguousarray(array)).pin_memory().to(self.device, non_blocking=True)
         return super().to_torch(array, copy=copy)
 
@@ -520,8 +523,8 @@ class FrameStackReplayBuffer(DictReplayBuffer):
         if not self.valid_mask(batch_inds, env_indices).all():
             raise IndexError("Some requested transitions are not stored (empty slot or frames overwritten)")
         if self.storage == "device":
-            as_device = lambda indices: th.as_tensor(np.asarray(indices)).to(self.device)  # noqa: E731
-            return self._gather_on_device(as_device(batch_inds), as_device(env_indices), env)
+            slots, envs = (th.as_tensor(np.asarray(indices)).to(self.device) for indices in (batch_inds, env_indices))
+            return self._gather_on_device(slots, envs, env)
 
         obs, next_obs = {}, {}
         for key in self.image_keys:

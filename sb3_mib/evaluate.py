@@ -350,15 +350,22 @@ def load_model(run: ModelRun, algos: dict[str, type[BaseAlgorithm]], device: str
     :param algos: algorithm name -> class.
     :param device: torch device.
     """
+    return load_for_evaluation(algos[run.algo], run.path, device)
+
+
+def load_for_evaluation(algo_class: type[BaseAlgorithm], path: str | Path, device: str = "auto") -> BaseAlgorithm:
+    """Load a saved model to act with, as ``rl_zoo3.enjoy`` does: no memory for a replay buffer that is never
+    filled (an off-policy model gets a 1-transition one), and schedules pickled by another Python need not load.
+
+    :param algo_class: the algorithm class that saved it.
+    :param path: the ``.zip`` file.
+    :param device: torch device.
+    """
     from stable_baselines3.common.off_policy_algorithm import OffPolicyAlgorithm
 
-    algo_class = algos[run.algo]
-    kwargs: dict[str, Any] = {}
-    if issubclass(algo_class, OffPolicyAlgorithm):
-        kwargs["buffer_size"] = 1  # as rl_zoo3.enjoy: no memory for a buffer that is never filled
-    # As rl_zoo3.enjoy: schedules pickled by another Python need not load.
+    kwargs: dict[str, Any] = {"buffer_size": 1} if issubclass(algo_class, OffPolicyAlgorithm) else {}
     custom_objects = {"learning_rate": 0.0, "lr_schedule": lambda _: 0.0}
-    return algo_class.load(run.path, device=device, custom_objects=custom_objects, **kwargs)
+    return algo_class.load(path, device=device, custom_objects=custom_objects, **kwargs)
 
 
 def evaluate_model(

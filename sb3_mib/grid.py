@@ -47,9 +47,11 @@ from sb3_mib.evaluate import (
     env_folder_name,
     evaluate_model,
     interquartile_mean,
+    load_for_evaluation,
     make_conditions,
     noise_condition_name,
     stratified_bootstrap_ci,
+    summarize,
 )
 
 
@@ -185,14 +187,10 @@ def zero_shot_returns(model: Any, spec: RunSpec, zero_shot: ZeroShot) -> dict[st
 
 
 def load_final_model(spec: RunSpec, path: Path) -> Any:
-    """Load a run's saved final model for evaluation (no env, no replay buffer)."""
+    """Load a run's saved final model for evaluation (no env, a 1-transition replay buffer)."""
     from sb3_mib.baselines.registry import contender_kwargs
 
-    algorithm, _ = contender_kwargs(spec.method)
-    # The schedules are not needed to act, and a pickled lambda may not load in another Python.
-    custom_objects = {"learning_rate": 0.0, "lr_schedule": lambda _: 0.0}
-    # buffer_size=1: acting needs no replay buffer, and the saved size (100K) would allocate one (as rl_zoo3.enjoy)
-    return algorithm.load(path, device=spec.device, custom_objects=custom_objects, buffer_size=1)  # type: ignore[attr-defined]
+    return load_for_evaluation(contender_kwargs(spec.method)[0], path, spec.device)
 
 
 class EvalFromStart(EvalCallback):
@@ -743,16 +741,15 @@ def relative_returns(perturbed: Sequence[float], clean: Sequence[float]) -> list
 
 
 def _stats(values: Sequence[float], reps: int) -> dict[str, Any]:
-    """Statistics across seeds of the defined values (a ratio is NaN for a seed whose clean score is not positive);
-    ``n`` counts the seeds they cover, ``values`` keeps them all."""
+    """:func:`sb3_mib.evaluate.summarize` of the defined values (a ratio is NaN for a seed whose clean score is not
+    positive); ``n`` counts the seeds they cover, ``values`` keeps them all."""
     array = np.asarray(values, dtype=np.float64)
     finite = array[np.isfinite(array)]
     stats: dict[str, Any] = {"values": [float(v) for v in array], "n": len(finite)}
     if len(finite) == 0:
         return {**stats, "mean": math.nan, "se": math.nan, "iqm": math.nan, "ci": [math.nan, math.nan]}
-    se = float(finite.std(ddof=1) / math.sqrt(len(finite))) if len(finite) > 1 else math.nan
-    low, high = stratified_bootstrap_ci(finite, reps=reps)
-    return {**stats, "mean": float(finite.mean()), "se": se, "iqm": interquartile_mean(finite), "ci": [low, high]}
+    summary = summarize(finite.tolist(), reps=reps)
+    return {**stats, "mean": summary["mean"], "se": summary["se"], "iqm": summary["iqm"], "ci": summary["iqm_ci"]}
 
 
 def robustness_summary(

@@ -49,7 +49,7 @@ def contrastive_accuracy(model: MuMMISAC, batches: int = 4) -> dict[str, float]:
         for _ in range(batches):
             inputs, actions, next_inputs = batch_inputs(model)
             metrics: dict[str, list[th.Tensor]] = defaultdict(list)
-            model._auxiliary_loss(model._encode(inputs), actions, next_inputs, metrics)
+            model._auxiliary_loss(model.policy.encoder(inputs), actions, next_inputs, metrics)
             for key in KEYS:
                 accuracy[key].append(float(metrics[f"mummi_info_nce_accuracy_{key}"][0]))
     np.random.set_state(state)
@@ -76,7 +76,7 @@ def test_loss_contrasts_the_predicted_next_state_with_the_next_observations_expe
     model = make_mummi(learning_starts=100, contrastive_coef=0.5)
     policy = model.policy
     inputs, actions, next_inputs = batch_inputs(model, batch_size=32)
-    features = model._encode(inputs)
+    features = model.policy.encoder(inputs)
     metrics: dict[str, list[th.Tensor]] = defaultdict(list)
     loss = model._auxiliary_loss(features, actions, next_inputs, metrics)
     # By hand: queries g(P(j_t, a_t)); keys the online experts' means on the first shifted copy of o_{t+1}.
@@ -113,6 +113,6 @@ def test_save_and_load_keep_the_transition(tmp_path):
     # The same minibatch gives the same MuMMI loss before and after the round trip.
     inputs, actions, next_inputs = batch_inputs(model, batch_size=32)
     with th.no_grad():
-        original = model._auxiliary_loss(model._encode(inputs), actions, next_inputs, defaultdict(list))
-        reloaded = loaded._auxiliary_loss(loaded._encode(inputs), actions, next_inputs, defaultdict(list))
+        original = model._auxiliary_loss(model.policy.encoder(inputs), actions, next_inputs, defaultdict(list))
+        reloaded = loaded._auxiliary_loss(loaded.policy.encoder(inputs), actions, next_inputs, defaultdict(list))
     assert th.equal(original, reloaded)

@@ -13,9 +13,8 @@ the critic trains the encoders, the actor sees s_t detached, targets by EMA), ge
 the next observation, and the Q loss the mean over ``q_augmentations`` (M) random shifts of the observation.
 K = M = 1 is plain SAC-AE-style SAC. Both sets of augmented copies go through the encoders as one batch.
 
-Two hooks let a baseline add its representation learning without a second train loop: ``_encode`` (how the
-critic's features are computed; MuMMI fuses its experts there) and ``_auxiliary_loss`` (a loss minimised by
-``auxiliary_optimizer`` over ``_auxiliary_params`` from the same forward pass; DB and MuMMI).
+One hook lets a baseline add its representation learning without a second train loop: ``_auxiliary_loss`` (a loss
+minimised by ``auxiliary_optimizer`` over ``_auxiliary_params`` from the same forward pass; DB and MuMMI).
 
 What the actor reads is the policy's ``actor_encoder``, as for MIB: by default (``"shared"``) the critic's s_t,
 detached as a whole, so that no actor gradient reaches any encoder parameter; with ``"sac_ae"`` (SAC-AE's and
@@ -190,10 +189,6 @@ class ConcatSAC(SAC):
             next_v = (next_q - ent_coef * next_log_prob.reshape(-1, 1)).view(self.target_augmentations, -1, 1).mean(dim=0)
             return rewards + (1 - dones) * discounts * next_v
 
-    def _encode(self, inputs: dict[str, th.Tensor]) -> th.Tensor:
-        """The online features of the (augmented, preprocessed) observations the critic loss sees."""
-        return self.policy.encoder(inputs)
-
     def _auxiliary_loss(
         self, features: th.Tensor, actions: th.Tensor, next_inputs: dict[str, th.Tensor], metrics: dict[str, list[th.Tensor]]
     ) -> th.Tensor | None:
@@ -221,7 +216,7 @@ class ConcatSAC(SAC):
             target_q = self._target_q(next_inputs, data.rewards, data.dones, discounts, ent_coef)
             # M augmented copies of the observation in one batch; the first copy also feeds the actor.
             inputs = self._augmented(data.observations, n_q)  # type: ignore[arg-type]
-            features = self._encode(inputs)
+            features = policy.encoder(inputs)
             current_q = policy.q_values(features, _repeat(data.actions, n_q))
             # SAC-AE's critic loss (sum over the Q networks of their MSE), averaged over the M copies (DrQ).
             critic_loss = (current_q - _repeat(target_q, n_q)).pow(2).mean(dim=0).sum()

@@ -38,7 +38,6 @@ ensure_gl_backend()
 import gymnasium as gym  # noqa: E402
 import numpy as np  # noqa: E402
 from dm_control.mujoco import engine  # noqa: E402
-from dm_control.mujoco.wrapper import MjvOption  # noqa: E402
 from shimmy.dm_control_compatibility import DmControlCompatibilityV0  # noqa: E402
 
 from sb3_mib.envs.perturbations import ProprioNoise, background_mask  # noqa: E402
@@ -61,7 +60,6 @@ class TaskSpec:
     :param camera: name of the egocentric camera.
     :param third_person_camera: camera used by ``render()`` (videos).
     :param floor_geoms: returns the geom ids of the floor (background for video compositing), given the dm_env.
-    :param geom_groups_on: extra geom groups to draw (none of the tasks needs one: the Ant's walls are group 0).
     """
 
     domain: str
@@ -74,7 +72,6 @@ class TaskSpec:
     camera: str
     third_person_camera: str
     floor_geoms: Callable[[Any], list[int]]
-    geom_groups_on: tuple[int, ...] = ()
 
 
 def _walker(move_speed: float) -> Callable[[bool], Any]:
@@ -178,9 +175,6 @@ class EgocentricEnv(DmControlCompatibilityV0):
     ):
         # An instance dict first: Shimmy's __init__ writes render_fps into self.metadata (else the class dict).
         self.metadata = dict(self.metadata)
-        third_person_option = MjvOption()
-        for group in spec.geom_groups_on:
-            third_person_option.geomgroup[group] = 1
         super().__init__(
             dm_env,
             render_mode=render_mode,
@@ -188,7 +182,6 @@ class EgocentricEnv(DmControlCompatibilityV0):
                 "camera_id": spec.third_person_camera,
                 "height": 240,
                 "width": 320,
-                "scene_option": third_person_option,
             },
         )
         self.task_spec = spec
@@ -223,8 +216,6 @@ class EgocentricEnv(DmControlCompatibilityV0):
         self.camera = engine.Camera(physics, height=image_size, width=image_size, camera_id=spec.camera)
         warn_if_software_renderer(physics)  # the Camera made the GL context
         apply_render_quality(self.camera, render_quality)
-        for group in spec.geom_groups_on:
-            self.camera.option.geomgroup[group] = 1
         self.floor_geom_ids = np.asarray(spec.floor_geoms(dm_env), dtype=np.int64)
 
         self._stack: np.ndarray = np.zeros(image_shape, dtype=np.uint8)

@@ -26,7 +26,6 @@ from stable_baselines3.common.noise import ActionNoise
 from stable_baselines3.common.policies import BasePolicy
 from stable_baselines3.common.preprocessing import preprocess_obs
 from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, Schedule
-from stable_baselines3.common.utils import update_learning_rate
 from stable_baselines3.sac.policies import SACPolicy
 
 from sb3_mib import losses
@@ -126,6 +125,7 @@ class SAC(SB3SAC):
         # Training metrics summed on the device between two log dumps (see _end_train).
         self._metric_sums: dict[str, th.Tensor] = {}
         self._metric_counts: dict[str, int] = {}
+        self._in_train = False
         super().__init__(
             policy,
             env,
@@ -266,6 +266,7 @@ class SAC(SB3SAC):
 
     def _begin_train(self) -> dict[str, list[th.Tensor]]:
         """Training mode and SB3's learning-rate schedule (actor, critic, temperature); returns the metric store."""
+        self._in_train = True  # SB3's code below reads the logger: that must not read the pending metrics
         self.policy.set_training_mode(True)
         optimizers: list[th.optim.Optimizer] = [self.policy.actor.optimizer, self.policy.critic.optimizer]
         if self.ent_coef_optimizer is not None:
@@ -327,9 +328,9 @@ class SAC(SB3SAC):
         self._n_updates += gradient_steps
         self._logger.record("train/n_updates", self._n_updates, exclude="tensorboard")
         for name, values in metrics.items():
-            total = th.stack(values).float().sum()
-            self._metric_sums[name] = self._metric_sums[name] + total if name in self._metric_sums else total
+            self._metric_sums[name] = self._metric_sums.get(name, 0) + th.stack(values).float().sum()
             self._metric_counts[name] = self._metric_counts.get(name, 0) + len(values)
+        self._in_train = False
 
     def _record_metrics(self) -> None:
         """Record the means of the pending metric sums in SB3's logger (one transfer) and start new sums."""
@@ -341,17 +342,12 @@ class SAC(SB3SAC):
         for name, value in zip(names, means, strict=True):
             self._logger.record(f"train/{name}", float(value))
 
-    def _update_learning_rate(self, optimizers: list[th.optim.Optimizer] | th.optim.Optimizer) -> None:
-        # SB3's, through _logger: reading the logger property at every train() would read the pending metrics.
-        learning_rate = self.lr_schedule(self._current_progress_remaining)
-        self._logger.record("train/learning_rate", learning_rate)
-        for optimizer in optimizers if isinstance(optimizers, list) else [optimizers]:
-            update_learning_rate(optimizer, learning_rate)
-
     @property
     def logger(self) -> Logger:
-        """SB3's logger, holding the training metrics still pending on the device (recorded on this access)."""
-        self._record_metrics()
+        """SB3's logger, holding the training metrics still pending on the device (recorded on this access, except
+        from inside ``train()``, where reading them would make every gradient step wait for the device)."""
+        if not self._in_train:
+            self._record_metrics()
         return self._logger
 
     def _mib_loss(
@@ -415,7 +411,7 @@ class SAC(SB3SAC):
     def _excluded_save_params(self) -> list[str]:
         # The parameter lists are views of the policy, rebuilt by _setup_model.
         derived = ["_q_params", "_q_target_params", "_encoder_params", "_encoder_target_params", "_critic_params"]
-        metrics = ["_metric_sums", "_metric_counts"]
+        metrics = ["_metric_sums", "_metric_counts", "_in_train"]
         return [*super()._excluded_save_params(), *derived, "_actor_params", "_mib_params", *metrics]
 
     def _get_torch_save_params(self) -> tuple[list[str], list[str]]:
