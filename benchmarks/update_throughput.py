@@ -7,11 +7,17 @@ Variants, all at the paper's batch (128) and observation (9x84x84 uint8 image + 
   (d) stable_baselines3.SAC(..., features_extractor_class=MIBExtractor)   stock SB3 on the same encoder
 Targets (issue 3): (a)/(b) <= 1.3 and (a) at least 1.25x faster than (d).
 
+With ``--compile`` it measures instead each contender eager against ``compile=True`` (issue 11), for MIB, Non-Loss
+and the baselines (``--methods``); the target on CPU is compiled / eager >= 1.1 for MIB, on a GPU >= 10x the eager
+path. It also reports the compile time (the first two gradient steps: both variants of the step).
+
     python benchmarks/update_throughput.py            # CPU: 5 rounds x 5 timed steps per variant
     python benchmarks/update_throughput.py --steps 200 --device cuda
+    python benchmarks/update_throughput.py --compile --device cpu --methods mib,mib_non_loss
 
 Every variant uses SB3's DictReplayBuffer filled with the same random transitions, so the numbers compare
-updates, not buffers. Results go to benchmarks/results/update_throughput.json.
+updates, not buffers. Results go to benchmarks/results/update_throughput.json (update_throughput_compile_<device>.json
+with ``--compile``).
 """
 
 from __future__ import annotations
@@ -31,6 +37,9 @@ from stable_baselines3.common.buffers import DictReplayBuffer
 from stable_baselines3.common.logger import configure
 
 from sb3_mib import SAC, MIBExtractor
+from sb3_mib.baselines.registry import make
+
+COMPILE_METHODS = ("mib", "mib_non_loss", "vanilla_sac", "drq_sac", "db_sac", "mummi_sac")
 
 
 class PaperShapedEnv(gym.Env):
@@ -64,6 +73,9 @@ def build(variant: str, env: gym.Env, batch_size: int, device: str):
     if variant == "d_sb3_mib_extractor":
         policy_kwargs = {"features_extractor_class": MIBExtractor, "net_arch": [1024, 1024]}
         return stable_baselines3.SAC("MultiInputPolicy", env, policy_kwargs=policy_kwargs, **common)
+    if variant.endswith(("/eager", "/compiled")):
+        name, mode = variant.split("/")
+        return make(name, env, replay_buffer_class=DictReplayBuffer, compile=mode == "compiled", **common)
     raise ValueError(variant)
 
 
@@ -92,27 +104,18 @@ def time_updates(model, steps: int, batch_size: int) -> float:
     return steps / (time.perf_counter() - start)
 
 
-def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--steps", type=int, default=5, help="timed gradient steps per variant and round")
-    parser.add_argument("--rounds", type=int, default=5, help="rounds; variants alternate within a round, the median is kept")
-    parser.add_argument("--warmup", type=int, default=2)
-    parser.add_argument("--batch-size", type=int, default=128)
-    parser.add_argument("--device", default="auto")
-    parser.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: torch's choice)")
-    parser.add_argument("--output", type=Path, default=Path(__file__).parent / "results" / "update_throughput.json")
-    args = parser.parse_args()
-    if args.threads:
-        th.set_num_threads(args.threads)
-    device = "cuda" if args.device == "auto" and th.cuda.is_available() else ("cpu" if args.device == "auto" else args.device)
-
+def measure(variants: list[str], args: argparse.Namespace, device: str) -> tuple[dict, dict, dict]:
+    """Build, fill and warm up every variant, then time them alternately; returns (samples, medians, warm-up seconds)."""
     env, rng = PaperShapedEnv(), np.random.default_rng(0)
-    models = {}
-    for variant in ("a_mib", "b_mib_no_loss", "c_sb3_default", "d_sb3_mib_extractor"):
+    models, warmup_seconds = {}, {}
+    for variant in variants:
         models[variant] = build(variant, env, args.batch_size, device)
         models[variant].set_logger(configure(folder=None, format_strings=[]))
         fill(models[variant], env, 4 * args.batch_size, rng)
-        models[variant].train(gradient_steps=args.warmup, batch_size=args.batch_size)
+        start = time.perf_counter()  # with compile=True: both variants of the step compile here
+        models[variant].train(gradient_steps=max(args.warmup, 2), batch_size=args.batch_size)
+        warmup_seconds[variant] = time.perf_counter() - start
+        print(f"{variant:22s} built; warm-up {warmup_seconds[variant]:.1f} s", flush=True)
     # Alternating the variants within each round spreads any load from other processes over all of them.
     samples: dict[str, list[float]] = {variant: [] for variant in models}
     for _ in range(args.rounds):
@@ -121,38 +124,72 @@ def main() -> None:
     results = {variant: float(np.median(values)) for variant, values in samples.items()}
     for variant, value in results.items():
         print(f"{variant:22s} {value:8.2f} gradient steps/s  (median of {args.rounds} rounds of {args.steps} steps)")
+    return samples, results, warmup_seconds
 
-    ratios = {
-        "a_over_b_time": results["b_mib_no_loss"] / results["a_mib"],
-        "a_speedup_over_d": results["a_mib"] / results["d_sb3_mib_extractor"],
-        "a_speedup_over_c": results["a_mib"] / results["c_sb3_default"],
-    }
-    targets = {
-        "a_over_b_time <= 1.3": ratios["a_over_b_time"] <= 1.3,
-        "a_speedup_over_d >= 1.25": ratios["a_speedup_over_d"] >= 1.25,
-    }
-    measured = {"a_over_b_time <= 1.3": ratios["a_over_b_time"], "a_speedup_over_d >= 1.25": ratios["a_speedup_over_d"]}
-    for name, met in targets.items():
-        print(f"target {name:26s} measured {measured[name]:.3f}: {'met' if met else 'MISSED'}")
-    print(f"speed (a)/(c) = {ratios['a_speedup_over_c']:.3f}")
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--steps", type=int, default=5, help="timed gradient steps per variant and round")
+    parser.add_argument("--rounds", type=int, default=5, help="rounds; variants alternate within a round, the median is kept")
+    parser.add_argument("--warmup", type=int, default=2)
+    parser.add_argument("--batch-size", type=int, default=128)
+    parser.add_argument("--device", default="auto")
+    parser.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: torch's choice)")
+    parser.add_argument("--compile", action="store_true", help="eager against compile=True, per contender")
+    parser.add_argument("--methods", default=",".join(COMPILE_METHODS), help="contenders measured with --compile")
+    parser.add_argument("--output", type=Path, default=None, help="JSON results (default: benchmarks/results/...)")
+    args = parser.parse_args()
+    if args.threads:
+        th.set_num_threads(args.threads)
+    device = "cuda" if args.device == "auto" and th.cuda.is_available() else ("cpu" if args.device == "auto" else args.device)
+    results_dir = Path(__file__).parent / "results"
     report = {
-        "benchmark": "update_throughput",
-        "device": device
-        if device != "cpu"
+        "benchmark": "update_throughput" + ("_compile" if args.compile else ""),
+        "device": th.cuda.get_device_name(0)
+        if device.startswith("cuda")
         else f"cpu ({platform.processor() or platform.machine()}, {th.get_num_threads()} threads)",
         "batch_size": args.batch_size,
         "timed_steps": args.steps,
         "rounds": args.rounds,
-        "samples": samples,
-        "steps_per_second": results,
-        "ratios": ratios,
-        "targets_met": targets,
         "torch": th.__version__,
         "stable_baselines3": stable_baselines3.__version__,
     }
-    args.output.parent.mkdir(parents=True, exist_ok=True)
-    args.output.write_text(json.dumps(report, indent=2))
-    print(f"wrote {args.output}")
+    if args.compile:
+        methods = [name for name in args.methods.split(",") if name]
+        variants = [f"{name}/{mode}" for name in methods for mode in ("eager", "compiled")]
+        samples, results, warmup_seconds = measure(variants, args, device)
+        speedups = {name: results[f"{name}/compiled"] / results[f"{name}/eager"] for name in methods}
+        compile_seconds = {name: warmup_seconds[f"{name}/compiled"] - warmup_seconds[f"{name}/eager"] for name in methods}
+        for name in methods:
+            print(f"compiled / eager {name:14s} {speedups[name]:.3f}x   compile time {compile_seconds[name]:.0f} s")
+        target = 10.0 if device.startswith("cuda") else 1.1
+        if "mib" in speedups:
+            met = speedups["mib"] >= target
+            print(f"target compiled / eager >= {target} for mib: measured {speedups['mib']:.3f}: {'met' if met else 'MISSED'}")
+            report["targets_met"] = {f"mib compiled / eager >= {target}": met}
+        report.update(samples=samples, steps_per_second=results, speedups=speedups, compile_seconds=compile_seconds)
+        output = args.output or results_dir / f"update_throughput_compile_{device.split(':')[0]}.json"
+    else:
+        variants = ["a_mib", "b_mib_no_loss", "c_sb3_default", "d_sb3_mib_extractor"]
+        samples, results, _ = measure(variants, args, device)
+        ratios = {
+            "a_over_b_time": results["b_mib_no_loss"] / results["a_mib"],
+            "a_speedup_over_d": results["a_mib"] / results["d_sb3_mib_extractor"],
+            "a_speedup_over_c": results["a_mib"] / results["c_sb3_default"],
+        }
+        targets = {
+            "a_over_b_time <= 1.3": ratios["a_over_b_time"] <= 1.3,
+            "a_speedup_over_d >= 1.25": ratios["a_speedup_over_d"] >= 1.25,
+        }
+        measured = {"a_over_b_time <= 1.3": ratios["a_over_b_time"], "a_speedup_over_d >= 1.25": ratios["a_speedup_over_d"]}
+        for name, met in targets.items():
+            print(f"target {name:26s} measured {measured[name]:.3f}: {'met' if met else 'MISSED'}")
+        print(f"speed (a)/(c) = {ratios['a_speedup_over_c']:.3f}")
+        report.update(samples=samples, steps_per_second=results, ratios=ratios, targets_met=targets)
+        output = args.output or results_dir / "update_throughput.json"
+    output.parent.mkdir(parents=True, exist_ok=True)
+    output.write_text(json.dumps(report, indent=2))
+    print(f"wrote {output}")
 
 
 if __name__ == "__main__":

@@ -48,10 +48,10 @@ def contrastive_accuracy(model: MuMMISAC, batches: int = 4) -> dict[str, float]:
     with th.no_grad():
         for _ in range(batches):
             inputs, actions, next_inputs = batch_inputs(model)
-            metrics: dict[str, list[th.Tensor]] = defaultdict(list)
+            metrics: dict[str, th.Tensor] = {}
             model._auxiliary_loss(model.policy.encoder(inputs), actions, next_inputs, metrics)
             for key in KEYS:
-                accuracy[key].append(float(metrics[f"mummi_info_nce_accuracy_{key}"][0]))
+                accuracy[key].append(float(metrics[f"mummi_info_nce_accuracy_{key}"]))
     np.random.set_state(state)
     return {key: float(np.mean(values)) for key, values in accuracy.items()}
 
@@ -77,7 +77,7 @@ def test_loss_contrasts_the_predicted_next_state_with_the_next_observations_expe
     policy = model.policy
     inputs, actions, next_inputs = batch_inputs(model, batch_size=32)
     features = model.policy.encoder(inputs)
-    metrics: dict[str, list[th.Tensor]] = defaultdict(list)
+    metrics: dict[str, th.Tensor] = {}
     loss = model._auxiliary_loss(features, actions, next_inputs, metrics)
     # By hand: queries g(P(j_t, a_t)); keys the online experts' means on the first shifted copy of o_{t+1}.
     queries = policy.joint_transform(policy.transition(th.cat([features, actions], dim=1)))
@@ -86,9 +86,9 @@ def test_loss_contrasts_the_predicted_next_state_with_the_next_observations_expe
     expected = 0.5 * sum(losses.info_nce_from_scores(score) for score in scores)
     assert th.allclose(loss, expected, atol=1e-5)
     for key, score in zip(KEYS, scores, strict=True):
-        assert float(metrics[f"mummi_info_nce_accuracy_{key}"][0]) == pytest.approx(float(losses.contrastive_accuracy(score)))
+        assert float(metrics[f"mummi_info_nce_accuracy_{key}"]) == pytest.approx(float(losses.contrastive_accuracy(score)))
     # The keys carry gradient, as in MuMMI: with the query detached, the loss still moves each expert's mean.
-    detached = model._auxiliary_loss(features.detach(), actions, next_inputs, defaultdict(list))
+    detached = model._auxiliary_loss(features.detach(), actions, next_inputs, {})
     output_biases = [policy.encoder.experts[key][2].bias for key in KEYS]  # [mean, pre-std] of each expert
     for key, grad in zip(KEYS, th.autograd.grad(detached, output_biases), strict=True):
         assert grad[: policy.encoder.features_dim].abs().sum() > 0, key
@@ -113,6 +113,6 @@ def test_save_and_load_keep_the_transition(tmp_path):
     # The same minibatch gives the same MuMMI loss before and after the round trip.
     inputs, actions, next_inputs = batch_inputs(model, batch_size=32)
     with th.no_grad():
-        original = model._auxiliary_loss(model.policy.encoder(inputs), actions, next_inputs, defaultdict(list))
-        reloaded = loaded._auxiliary_loss(loaded.policy.encoder(inputs), actions, next_inputs, defaultdict(list))
+        original = model._auxiliary_loss(model.policy.encoder(inputs), actions, next_inputs, {})
+        reloaded = loaded._auxiliary_loss(loaded.policy.encoder(inputs), actions, next_inputs, {})
     assert th.equal(original, reloaded)

@@ -30,7 +30,7 @@ import torch as th
 from gymnasium import spaces
 from stable_baselines3.common.policies import BasePolicy
 from stable_baselines3.common.torch_layers import BaseFeaturesExtractor
-from stable_baselines3.common.type_aliases import GymEnv, Schedule
+from stable_baselines3.common.type_aliases import DictReplayBufferSamples, GymEnv, Schedule
 from torch import nn
 
 from sb3_mib.augment import random_shift
@@ -190,46 +190,48 @@ class ConcatSAC(SAC):
             return rewards + (1 - dones) * discounts * next_v
 
     def _auxiliary_loss(
-        self, features: th.Tensor, actions: th.Tensor, next_inputs: dict[str, th.Tensor], metrics: dict[str, list[th.Tensor]]
+        self, features: th.Tensor, actions: th.Tensor, next_inputs: dict[str, th.Tensor], metrics: dict[str, th.Tensor]
     ) -> th.Tensor | None:
         """A representation loss that ``auxiliary_optimizer`` minimises over ``_auxiliary_params``; None: none.
 
         :param features: the first augmented copy's online features (with gradient)
         :param actions: the minibatch's actions
         :param next_inputs: the K augmented, preprocessed copies of the next observations, stacked
-        :param metrics: where to append the loss terms to log
+        :param metrics: where to put the step's loss terms to log (name -> 0-d tensor)
         """
         return None
 
-    def train(self, gradient_steps: int, batch_size: int = 64) -> None:
+    def _update(self, data: DictReplayBufferSamples, update_actor: bool, update_targets: bool) -> dict[str, th.Tensor]:
+        """One gradient step: DrQ's averaged critic loss, the auxiliary loss if any, the actor, the targets."""
         policy = self.policy
-        metrics = self._begin_train()
+        metrics: dict[str, th.Tensor] = {}
         n_q = self.q_augmentations
+        discounts = data.discounts if data.discounts is not None else self.gamma
+        ent_coef = th.exp(self.log_ent_coef.detach()) if self.log_ent_coef is not None else self.ent_coef_tensor
 
-        for gradient_step in range(gradient_steps):
-            step = self._n_updates + gradient_step
-            data = self.replay_buffer.sample(batch_size, env=self._vec_normalize_env)  # type: ignore[union-attr]
-            discounts = data.discounts if data.discounts is not None else self.gamma
-            ent_coef = th.exp(self.log_ent_coef.detach()) if self.log_ent_coef is not None else self.ent_coef_tensor
+        next_inputs = self._augmented(data.next_observations, self.target_augmentations)  # type: ignore[arg-type]
+        target_q = self._target_q(next_inputs, data.rewards, data.dones, discounts, ent_coef)
+        # M augmented copies of the observation in one batch; the first copy also feeds the actor.
+        inputs = self._augmented(data.observations, n_q)  # type: ignore[arg-type]
+        features = policy.encoder(inputs)
+        current_q = policy.q_values(features, _repeat(data.actions, n_q))
+        # SAC-AE's critic loss (sum over the Q networks of their MSE), averaged over the M copies (DrQ).
+        critic_loss = (current_q - _repeat(target_q, n_q)).pow(2).mean(dim=0).sum()
+        metrics["critic_loss"] = critic_loss.detach()
+        batch = data.actions.shape[0]
+        first = features[:batch]
 
-            next_inputs = self._augmented(data.next_observations, self.target_augmentations)  # type: ignore[arg-type]
-            target_q = self._target_q(next_inputs, data.rewards, data.dones, discounts, ent_coef)
-            # M augmented copies of the observation in one batch; the first copy also feeds the actor.
-            inputs = self._augmented(data.observations, n_q)  # type: ignore[arg-type]
-            features = policy.encoder(inputs)
-            current_q = policy.q_values(features, _repeat(data.actions, n_q))
-            # SAC-AE's critic loss (sum over the Q networks of their MSE), averaged over the M copies (DrQ).
-            critic_loss = (current_q - _repeat(target_q, n_q)).pow(2).mean(dim=0).sum()
-            metrics["critic_loss"].append(critic_loss.detach())
-            batch = data.actions.shape[0]
-            first = features[:batch]
+        auxiliary = self._auxiliary_loss(first, data.actions, next_inputs, metrics)
+        self._update_critic(critic_loss, auxiliary, self._auxiliary_params)
+        first_inputs = {key: value[:batch] for key, value in inputs.items()}
+        self._update_actor_and_targets(update_actor, update_targets, first, first_inputs, ent_coef, metrics)
+        return metrics
 
-            auxiliary = self._auxiliary_loss(first, data.actions, next_inputs, metrics)
-            self._update_critic(critic_loss, auxiliary, self.auxiliary_optimizer, self._auxiliary_params)
-            first_inputs = {key: value[:batch] for key, value in inputs.items()}
-            self._update_actor_and_targets(step, first, first_inputs, ent_coef, metrics)
-
-        self._end_train(gradient_steps, metrics)
+    def _optimizers(self) -> dict[str, th.optim.Optimizer]:
+        optimizers = super()._optimizers()
+        if self.auxiliary_optimizer is not None:
+            optimizers["representation"] = self.auxiliary_optimizer
+        return optimizers
 
     def _excluded_save_params(self) -> list[str]:
         # The MIB arguments sb3_mib.SAC sets are meaningless here; __init__ sets them again on load.

@@ -154,7 +154,7 @@ class DBSAC(ConcatSAC):
         self._encoder_target_params += list(self.policy.projection_head_target.parameters())
 
     def _auxiliary_loss(
-        self, features: th.Tensor, actions: th.Tensor, next_inputs: dict[str, th.Tensor], metrics: dict[str, list[th.Tensor]]
+        self, features: th.Tensor, actions: th.Tensor, next_inputs: dict[str, th.Tensor], metrics: dict[str, th.Tensor]
     ) -> th.Tensor:
         """The DB loss of the module docstring on one minibatch (the first augmented copy of the next observations)."""
         policy = self.policy
@@ -175,6 +175,6 @@ class DBSAC(ConcatSAC):
         nll = -th.distributions.Normal(predicted_mean, predicted_std).log_prob(next_codes).sum(dim=1).mean()
         loss = self.kl_weight * kl + self.nce_weight * info_nce + self.likelihood_weight * nll
         for name, value in (("db_kl", kl), ("db_info_nce", info_nce), ("db_nll", nll), ("db_loss", loss)):
-            metrics[name].append(value.detach())
-        metrics["db_info_nce_accuracy"].append(losses.contrastive_accuracy(scores.detach()))
+            metrics[name] = value.detach()
+        metrics["db_info_nce_accuracy"] = losses.contrastive_accuracy(scores.detach())
         return loss

@@ -221,7 +221,7 @@ class MuMMISAC(ConcatSAC):
         self.auxiliary_optimizer = th.optim.Adam(self._auxiliary_params, lr=self.mummi_learning_rate)
 
     def _auxiliary_loss(
-        self, features: th.Tensor, actions: th.Tensor, next_inputs: dict[str, th.Tensor], metrics: dict[str, list[th.Tensor]]
+        self, features: th.Tensor, actions: th.Tensor, next_inputs: dict[str, th.Tensor], metrics: dict[str, th.Tensor]
     ) -> th.Tensor:
         """``contrastive_coef * sum_m InfoNCE(g(P(j_t, a_t)), mu_m(o_{t+1}))``, mse kernel, first augmented copy."""
         policy = self.policy
@@ -234,7 +234,7 @@ class MuMMISAC(ConcatSAC):
         info_nce = th.stack([losses.info_nce_from_scores(score) for score in scores])
         loss = self.contrastive_coef * info_nce.sum()
         for key, value, score in zip(policy.encoder.codes.encoders, info_nce, scores, strict=True):
-            metrics[f"mummi_info_nce_{key}"].append(value.detach())
-            metrics[f"mummi_info_nce_accuracy_{key}"].append(losses.contrastive_accuracy(score.detach()))
-        metrics["mummi_loss"].append(loss.detach())
+            metrics[f"mummi_info_nce_{key}"] = value.detach()
+            metrics[f"mummi_info_nce_accuracy_{key}"] = losses.contrastive_accuracy(score.detach())
+        metrics["mummi_loss"] = loss.detach()
         return loss

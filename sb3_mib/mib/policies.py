@@ -32,6 +32,7 @@ from __future__ import annotations
 
 import contextvars
 import copy
+import math
 import warnings
 from collections.abc import Iterator
 from typing import Any, TypeVar
@@ -80,9 +81,23 @@ class MIBActor(Actor):
         return self.dist_params_from_features(self.extract_features(obs, self.features_extractor))
 
     def action_log_prob_from_features(self, features: th.Tensor) -> tuple[th.Tensor, th.Tensor]:
-        """A reparameterised action and its log-probability given j_t (pass it detached to keep the encoder out)."""
+        """A reparameterised action and its log-probability given j_t (pass it detached to keep the encoder out).
+
+        The numbers of SB3's ``SquashedDiagGaussianDistribution.log_prob_from_params`` (same draw, same formulas),
+        computed without storing the distribution on ``action_dist``: a compiled step cannot leave tensors that
+        carry autograd history on a Python object.
+        """
         mean_actions, log_std, kwargs = self.dist_params_from_features(features)
-        return self.action_dist.log_prob_from_params(mean_actions, log_std, **kwargs)
+        if self.use_sde:
+            return self.action_dist.log_prob_from_params(mean_actions, log_std, **kwargs)
+        std = th.ones_like(mean_actions) * log_std.exp()
+        gaussian_actions = mean_actions + std * th.randn_like(mean_actions)
+        actions = th.tanh(gaussian_actions)
+        log_normalizer = math.log(math.sqrt(2 * math.pi))
+        gaussian_log_prob = -((gaussian_actions - mean_actions) ** 2) / (2 * std**2) - std.log() - log_normalizer
+        # The tanh change of variables, with SB3's epsilon.
+        log_prob = gaussian_log_prob.sum(dim=1) - th.log(1 - actions**2 + 1e-6).sum(dim=1)
+        return actions, log_prob
 
 
 class SharedEncoderPolicy(SACPolicy):

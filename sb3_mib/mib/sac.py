@@ -15,20 +15,21 @@ from __future__ import annotations
 
 import warnings
 from collections import defaultdict
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from typing import Any, ClassVar, TypeVar
 
 import torch as th
+from gymnasium import spaces
 from stable_baselines3 import SAC as SB3SAC
 from stable_baselines3.common.buffers import ReplayBuffer
 from stable_baselines3.common.logger import Logger
 from stable_baselines3.common.noise import ActionNoise
 from stable_baselines3.common.policies import BasePolicy
-from stable_baselines3.common.preprocessing import preprocess_obs
-from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, Schedule
+from stable_baselines3.common.preprocessing import is_image_space, preprocess_obs
+from stable_baselines3.common.type_aliases import DictReplayBufferSamples, GymEnv, MaybeCallback, Schedule
 from stable_baselines3.sac.policies import SACPolicy
 
-from sb3_mib import losses
+from sb3_mib import compiling, losses
 from sb3_mib.augment import random_shift
 from sb3_mib.buffers import FrameStackReplayBuffer
 from sb3_mib.mib.policies import MIBPolicy, building_for_mib
@@ -48,6 +49,10 @@ class SAC(SB3SAC):
     :param encoder_tau: EMA rate of the target encoders and the target projection head (0.05)
     :param actor_update_interval: update the actor and the temperature every this many gradient steps (2)
     :param image_pad: random-shift padding in pixels for image keys (4; 0 turns augmentation off)
+    :param compile: run each gradient step as one ``torch.compile`` graph (CUDA graphs on CUDA, inductor on CPU; see
+        :mod:`sb3_mib.compiling`). The same numbers as eager; the first ``train()`` pays the compilation (two graphs:
+        the steps with and without the actor's update). It is not saved with the model's weights: pass
+        ``compile=True`` to ``load`` to compile a loaded model.
     :param target_update_interval: update the target networks every this many gradient steps. Default: 2 (the
         paper's) with sb3-mib's policies (``"MIBPolicy"`` and the baselines'), whose ``train()`` counts gradient
         steps across calls; 1 (SB3's) with other policies, since SB3's ``train()`` counts within each call, where
@@ -105,6 +110,7 @@ class SAC(SB3SAC):
         encoder_tau: float = 0.05,
         actor_update_interval: int = 2,
         image_pad: int = 4,
+        compile: bool | dict[str, Any] = False,
         _init_setup_model: bool = True,
     ):
         if kl_coef < 0:
@@ -121,7 +127,12 @@ class SAC(SB3SAC):
         self.encoder_tau = encoder_tau
         self.actor_update_interval = actor_update_interval
         self.image_pad = image_pad
+        self.compile = compile
         self.mib_optimizer = None
+        self._compiled_update: Callable[..., tuple[th.Tensor, tuple[str, ...]]] | None = None  # built by train()
+        self._learning_rate: th.Tensor | None = None  # SB3's current learning rate, on the device, for the compiled step
+        self._compiled_adams: dict[str, compiling.CompiledAdam] = {}
+        self._scaled_keys: frozenset[str] | None = None  # the image keys _preprocess scales to [0, 1]
         # Training metrics summed on the device between two log dumps (see _end_train).
         self._metric_sums: dict[str, th.Tensor] = {}
         self._metric_counts: dict[str, int] = {}
@@ -191,12 +202,26 @@ class SAC(SB3SAC):
         self.replay_buffer_kwargs = {"frame_stack": int(frame_stacks[0]), **self.replay_buffer_kwargs}
 
     def _setup_model(self) -> None:
+        if self.compile and not issubclass(self.policy_class, self.frame_once_policies):
+            raise ValueError(
+                f"compile=True compiles {type(self).__name__}'s own gradient step, which trains "
+                f"{', '.join(p.__name__ for p in self.frame_once_policies)}; with {self.policy_class.__name__} SB3's "
+                "train() runs: pass compile=False."
+            )
+        self._compiled_update = None  # a loaded or re-set-up model compiles its own step again
+        self._compiled_adams = {}
         self._choose_replay_buffer()
         token = building_for_mib.set(True)
         try:
             super()._setup_model()
         finally:
             building_for_mib.reset(token)
+        if isinstance(self.observation_space, spaces.Dict):
+            self._scaled_keys = frozenset(
+                key
+                for key, space in self.observation_space.spaces.items()
+                if self.policy.normalize_images and is_image_space(space)
+            )
         if not self.is_mib:
             return
         self.mib_optimizer = th.optim.Adam(self.policy.mib_parameters(), lr=self.mib_learning_rate, fused=True)
@@ -219,48 +244,79 @@ class SAC(SB3SAC):
         return {**{key: observations[key] for key in encoder.vector_keys}, **images}
 
     def _preprocess(self, observations: dict[str, th.Tensor]) -> dict[str, th.Tensor]:
-        return preprocess_obs(observations, self.observation_space, self.policy.normalize_images)  # type: ignore[return-value]
+        """SB3's ``preprocess_obs`` (float, images scaled to [0, 1]), with the keys to scale chosen once: its checks of
+        the spaces' bounds would otherwise run (and, compiled, break the graph) at every step."""
+        assert self._scaled_keys is not None
+        spaces_ = self.observation_space.spaces  # type: ignore[attr-defined]
+        inputs = {}
+        for key, value in observations.items():
+            if not isinstance(spaces_[key], spaces.Box):  # one-hot encodings: SB3's own
+                inputs[key] = preprocess_obs(value, spaces_[key], self.policy.normalize_images)
+            else:
+                inputs[key] = value.float() / 255.0 if key in self._scaled_keys else value.float()
+        return inputs  # type: ignore[return-value]
 
-    @staticmethod
-    def _step(optimizer: th.optim.Optimizer, params: Sequence[th.Tensor], grads: tuple[th.Tensor, ...]) -> None:
-        for param, grad in zip(params, grads, strict=True):
+    def _step(self, role: str, grads: Sequence[th.Tensor]) -> None:
+        """One step of the optimizer of ``role`` (a key of :meth:`_optimizers`) with these gradients of its parameters:
+        ``optimizer.step()``, or under ``compile=True`` the same Adam update inside the graph (``CompiledAdam``).
+
+        The actor, the critic and the temperature follow SB3's ``learning_rate`` schedule; the representation
+        optimizer (MIB's, the baselines') keeps its own constant rate.
+        """
+        if th.compiler.is_compiling():
+            self._compiled_adams[role].step(grads, None if role == "representation" else self._learning_rate)
+            return
+        optimizer = self._optimizers()[role]
+        for param, grad in zip([p for group in optimizer.param_groups for p in group["params"]], grads, strict=True):
             param.grad = grad
         optimizer.step()
 
     def train(self, gradient_steps: int, batch_size: int = 64) -> None:
-        if not self.is_mib:
-            return super().train(gradient_steps, batch_size)
-        policy, actor = self.policy, self.policy.actor
+        if not isinstance(self.policy, self.frame_once_policies):
+            return super().train(gradient_steps, batch_size)  # SB3's own update for SB3's policies
         metrics = self._begin_train()
-
         for gradient_step in range(gradient_steps):
             step = self._n_updates + gradient_step
-            # Sample a minibatch and random-shift its images (DrQ).
             data = self.replay_buffer.sample(batch_size, env=self._vec_normalize_env)  # type: ignore[union-attr]
-            obs, next_obs = self._augment(data.observations), self._augment(data.next_observations)  # type: ignore[arg-type]
-            discounts = data.discounts if data.discounts is not None else self.gamma
-            ent_coef = th.exp(self.log_ent_coef.detach()) if self.log_ent_coef is not None else self.ent_coef_tensor
-
-            # Joint representation j_t (Eq. "encoding"), computed once and shared by the critic and MIB losses.
-            inputs = self._preprocess(obs)
-            joint = policy.encoder(inputs)
-            with th.no_grad():
-                next_inputs = self._preprocess(next_obs)  # scaled once for both the online and the target encoder
-                next_actions, next_log_prob = actor.action_log_prob_from_features(policy.actor_extractor(next_inputs))
-                next_joint_target = policy.target_encoder(next_inputs)
-                next_q = policy.q_values(next_joint_target, next_actions, target=True).min(dim=1, keepdim=True).values
-                target_q = data.rewards + (1 - data.dones) * discounts * (next_q - ent_coef * next_log_prob.reshape(-1, 1))
-            # SAC-AE's critic loss: the sum of both Q networks' MSE; it trains the Q networks and the encoders up to j_t.
-            critic_loss = (policy.q_values(joint, data.actions) - target_q).pow(2).mean(dim=0).sum()
-            metrics["critic_loss"].append(critic_loss.detach())
-
-            mib_loss = self._mib_loss(joint, data.actions, next_joint_target, metrics) if self.mib_loss else None
-            self._update_critic(critic_loss, mib_loss, self.mib_optimizer, self._mib_params)
-
-            # Actor and temperature (no gradient into the critic's encoder); EMA of the targets at the paper's two rates.
-            self._update_actor_and_targets(step, joint, inputs, ent_coef, metrics)
-
+            assert isinstance(data, DictReplayBufferSamples)
+            update_actor, update_targets = step % self.actor_update_interval == 0, step % self.target_update_interval == 0
+            for name, value in self._gradient_step(data, update_actor, update_targets).items():
+                metrics[name].append(value)
         self._end_train(gradient_steps, metrics)
+
+    def _update(self, data: DictReplayBufferSamples, update_actor: bool, update_targets: bool) -> dict[str, th.Tensor]:
+        """One gradient step of Algorithm 1 on a sampled minibatch; returns its metrics (tensors, on the device).
+
+        :param data: the minibatch, as the replay buffer returns it
+        :param update_actor: also step the actor and the temperature (every ``actor_update_interval`` steps)
+        :param update_targets: also move the target networks (every ``target_update_interval`` steps)
+        """
+        policy, actor = self.policy, self.policy.actor
+        metrics: dict[str, th.Tensor] = {}
+        # Random-shift the minibatch's images (DrQ).
+        obs, next_obs = self._augment(data.observations), self._augment(data.next_observations)  # type: ignore[arg-type]
+        discounts = data.discounts if data.discounts is not None else self.gamma
+        ent_coef = th.exp(self.log_ent_coef.detach()) if self.log_ent_coef is not None else self.ent_coef_tensor
+
+        # Joint representation j_t (Eq. "encoding"), computed once and shared by the critic and MIB losses.
+        inputs = self._preprocess(obs)
+        joint = policy.encoder(inputs)
+        with th.no_grad():
+            next_inputs = self._preprocess(next_obs)  # scaled once for both the online and the target encoder
+            next_actions, next_log_prob = actor.action_log_prob_from_features(policy.actor_extractor(next_inputs))
+            next_joint_target = policy.target_encoder(next_inputs)
+            next_q = policy.q_values(next_joint_target, next_actions, target=True).min(dim=1, keepdim=True).values
+            target_q = data.rewards + (1 - data.dones) * discounts * (next_q - ent_coef * next_log_prob.reshape(-1, 1))
+        # SAC-AE's critic loss: the sum of both Q networks' MSE; it trains the Q networks and the encoders up to j_t.
+        critic_loss = (policy.q_values(joint, data.actions) - target_q).pow(2).mean(dim=0).sum()
+        metrics["critic_loss"] = critic_loss.detach()
+
+        mib_loss = self._mib_loss(joint, data.actions, next_joint_target, metrics) if self.mib_loss else None
+        self._update_critic(critic_loss, mib_loss, self._mib_params)
+
+        # Actor and temperature (no gradient into the critic's encoder); EMA of the targets at the paper's two rates.
+        self._update_actor_and_targets(update_actor, update_targets, joint, inputs, ent_coef, metrics)
+        return metrics
 
     # The steps of train() that MIB and the concatenation baselines (sb3_mib.baselines.common) share.
 
@@ -272,48 +328,85 @@ class SAC(SB3SAC):
         if self.ent_coef_optimizer is not None:
             optimizers.append(self.ent_coef_optimizer)
         self._update_learning_rate(optimizers)
+        if self.compile:
+            self._prepare_compiled_update()
+            assert self._learning_rate is not None
+            self._learning_rate.fill_(self.lr_schedule(self._current_progress_remaining))  # no recompilation, no sync
         return defaultdict(list)
 
-    def _update_critic(
-        self,
-        critic_loss: th.Tensor,
-        auxiliary_loss: th.Tensor | None = None,
-        auxiliary_optimizer: th.optim.Optimizer | None = None,
-        auxiliary_params: Sequence[th.Tensor] | None = None,
-    ) -> None:
-        """Step the critic's optimizer on the critic loss and, when given, a second optimizer on a representation
-        loss. Both gradients are taken from the same forward pass before either step, so each Adam gets its own
-        loss's gradient (CURL's and SAC-AE's separate encoder updates)."""
-        if auxiliary_loss is None:
-            self._step(self.policy.critic.optimizer, self._critic_params, th.autograd.grad(critic_loss, self._critic_params))
+    def _gradient_step(self, data: DictReplayBufferSamples, update_actor: bool, update_targets: bool) -> dict[str, th.Tensor]:
+        """:meth:`_update`, eager or compiled (``compile=True``)."""
+        if self._compiled_update is None:
+            return self._update(data, update_actor, update_targets)
+        values, names = self._compiled_update(data, update_actor, update_targets)
+        if self.device.type == "cuda":
+            values = values.clone()  # the next CUDA-graph replay overwrites its outputs
+        return dict(zip(names, values, strict=True))
+
+    def _stacked_update(
+        self, data: DictReplayBufferSamples, update_actor: bool, update_targets: bool
+    ) -> tuple[th.Tensor, tuple[str, ...]]:
+        # What gets compiled: the metrics leave the graph as one tensor (one output to copy out of a CUDA graph).
+        metrics = self._update(data, update_actor, update_targets)
+        return th.stack([value.float().reshape(()) for value in metrics.values()]), tuple(metrics)
+
+    def _optimizers(self) -> dict[str, th.optim.Optimizer]:
+        """Every optimizer a gradient step steps, by role: critic, actor, temperature, representation."""
+        optimizers = {"critic": self.policy.critic.optimizer, "actor": self.policy.actor.optimizer}
+        if self.ent_coef_optimizer is not None:
+            optimizers["temperature"] = self.ent_coef_optimizer
+        if self.mib_optimizer is not None and self.mib_loss:
+            optimizers["representation"] = self.mib_optimizer
+        return optimizers
+
+    def _prepare_compiled_update(self) -> None:
+        """Compile the gradient step on first use, and again when an optimizer's state was replaced (a load)."""
+        if self._compiled_update is not None and all(adam.is_current() for adam in self._compiled_adams.values()):
             return
-        assert auxiliary_optimizer is not None and auxiliary_params is not None
+        capturable = self.device.type == "cuda"
+        self._compiled_adams = {role: compiling.CompiledAdam(opt, capturable) for role, opt in self._optimizers().items()}
+        self._learning_rate = th.zeros((), device=self.device)
+        th._dynamo.mark_static_address(self._learning_rate)
+        options = self.compile if isinstance(self.compile, dict) else None
+        self._compiled_update = compiling.compile_step(self._stacked_update, self.device, options)
+
+    def _update_critic(
+        self, critic_loss: th.Tensor, auxiliary_loss: th.Tensor | None = None, auxiliary_params: Sequence[th.Tensor] = ()
+    ) -> None:
+        """Step the critic's optimizer on the critic loss and, when given, the representation optimizer on a
+        representation loss over ``auxiliary_params`` (its parameters). Both gradients are taken from the same forward
+        pass before either step, so each Adam gets its own loss's gradient (CURL's and SAC-AE's separate encoder
+        updates)."""
+        if auxiliary_loss is None:
+            self._step("critic", th.autograd.grad(critic_loss, self._critic_params))
+            return
         critic_grads = th.autograd.grad(critic_loss, self._critic_params, retain_graph=True)
         auxiliary_grads = th.autograd.grad(auxiliary_loss, auxiliary_params)
-        self._step(self.policy.critic.optimizer, self._critic_params, critic_grads)
-        self._step(auxiliary_optimizer, auxiliary_params, auxiliary_grads)
+        self._step("critic", critic_grads)
+        self._step("representation", auxiliary_grads)
 
     def _update_actor_and_targets(
         self,
-        step: int,
+        update_actor: bool,
+        update_targets: bool,
         features: th.Tensor,
         inputs: dict[str, th.Tensor],
         ent_coef: th.Tensor,
-        metrics: dict[str, list[th.Tensor]],
+        metrics: dict[str, th.Tensor],
     ) -> None:
-        """Every ``actor_update_interval`` steps the actor and temperature; every ``target_update_interval`` steps the
-        EMA of the Q networks and the encoders.
+        """The actor and temperature step (``update_actor``) and the EMA of the Q networks and the encoders
+        (``update_targets``).
 
         The Q networks judge the actor's actions on the critic's ``features``, detached; the actor reads the same
         features (``actor_encoder="shared"``) or its own copy of the encoder on ``inputs``, whose conv trunks are
         read detached (``"sac_ae"``). Either way no actor gradient reaches the critic's encoder.
         """
-        if step % self.actor_update_interval == 0:
+        if update_actor:
             q_features = features.detach()
             shared = self.policy.actor_encoder == "shared"
             actor_features = q_features if shared else self.policy.actor_extractor(inputs)
             self._update_actor_and_temperature(actor_features, q_features, ent_coef, metrics)
-        if step % self.target_update_interval == 0:
+        if update_targets:
             with th.no_grad():  # target <- target + tau (online - target): one fused kernel per list, no Python loop
                 th._foreach_lerp_(self._q_target_params, self._q_params, self.tau)
                 th._foreach_lerp_(self._encoder_target_params, self._encoder_params, self.encoder_tau)
@@ -351,7 +444,7 @@ class SAC(SB3SAC):
         return self._logger
 
     def _mib_loss(
-        self, joint: th.Tensor, actions: th.Tensor, next_joint_target: th.Tensor, metrics: dict[str, list[th.Tensor]]
+        self, joint: th.Tensor, actions: th.Tensor, next_joint_target: th.Tensor, metrics: dict[str, th.Tensor]
     ) -> th.Tensor:
         """The MIB objective of Eq. "loss" on one minibatch; records its terms in ``metrics``."""
         policy = self.policy
@@ -365,30 +458,28 @@ class SAC(SB3SAC):
         kl = losses.kl_to_standard_normal(mean, std)
         info_nce = losses.info_nce_from_scores(scores)
         loss = losses.mib_objective(kl, info_nce, self.kl_coef)
-        metrics["kl"].append(kl.detach().mean())
-        metrics["info_nce"].append(info_nce.detach())
-        metrics["mib_loss"].append(loss.detach())
-        metrics["info_nce_accuracy"].append(losses.contrastive_accuracy(scores.detach()))
+        metrics["kl"] = kl.detach().mean()
+        metrics["info_nce"] = info_nce.detach()
+        metrics["mib_loss"] = loss.detach()
+        metrics["info_nce_accuracy"] = losses.contrastive_accuracy(scores.detach())
         return loss
 
     def _update_actor_and_temperature(
-        self, actor_features: th.Tensor, q_features: th.Tensor, ent_coef: th.Tensor, metrics: dict[str, list[th.Tensor]]
+        self, actor_features: th.Tensor, q_features: th.Tensor, ent_coef: th.Tensor, metrics: dict[str, th.Tensor]
     ) -> None:
         policy = self.policy
         actions_pi, log_prob = policy.actor.action_log_prob_from_features(actor_features)
         log_prob = log_prob.reshape(-1, 1)
         min_q_pi = policy.q_values(q_features, actions_pi).min(dim=1, keepdim=True).values
         actor_loss = (ent_coef * log_prob - min_q_pi).mean()
-        self._step(policy.actor.optimizer, self._actor_params, th.autograd.grad(actor_loss, self._actor_params))
-        metrics["actor_loss"].append(actor_loss.detach())
-        metrics["ent_coef"].append(ent_coef)
+        self._step("actor", th.autograd.grad(actor_loss, self._actor_params))
+        metrics["actor_loss"] = actor_loss.detach()
+        metrics["ent_coef"] = ent_coef.reshape(())
         if self.ent_coef_optimizer is not None and self.log_ent_coef is not None:
             assert isinstance(self.target_entropy, float)
             ent_coef_loss = -(self.log_ent_coef * (log_prob.detach() + self.target_entropy)).mean()
-            self.ent_coef_optimizer.zero_grad(set_to_none=True)
-            ent_coef_loss.backward()
-            self.ent_coef_optimizer.step()
-            metrics["ent_coef_loss"].append(ent_coef_loss.detach())
+            self._step("temperature", th.autograd.grad(ent_coef_loss, [self.log_ent_coef]))
+            metrics["ent_coef_loss"] = ent_coef_loss.detach()
 
     def learn(
         self: SelfSAC,
@@ -412,7 +503,8 @@ class SAC(SB3SAC):
         # The parameter lists are views of the policy, rebuilt by _setup_model.
         derived = ["_q_params", "_q_target_params", "_encoder_params", "_encoder_target_params", "_critic_params"]
         metrics = ["_metric_sums", "_metric_counts", "_in_train"]
-        return [*super()._excluded_save_params(), *derived, "_actor_params", "_mib_params", *metrics]
+        compiled = ["_compiled_update", "_compiled_adams", "_learning_rate", "_scaled_keys"]
+        return [*super()._excluded_save_params(), *derived, "_actor_params", "_mib_params", *metrics, *compiled]
 
     def _get_torch_save_params(self) -> tuple[list[str], list[str]]:
         state_dicts, variables = super()._get_torch_save_params()

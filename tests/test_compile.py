@@ -1,0 +1,139 @@
+"""compile=True gives eager's numbers, in one graph per step variant, for MIB, its ablations and every baseline.
+
+Each test compiles its graphs once (tiny networks): inductor for MIB, the real default; Dynamo and AOTAutograd
+without inductor's code generation (``backend="aot_eager"``) for the others, which checks the same capture (one graph,
+``fullgraph=True``), the traced gradients and the functional Adam, at a tenth of the compile time on two cores.
+"""
+
+from __future__ import annotations
+
+import contextlib
+
+import numpy as np
+import pytest
+import torch as th
+from conftest import TinyMultimodalEnv, tiny_policy_kwargs
+from stable_baselines3.common.logger import configure
+
+from sb3_mib import SAC
+from sb3_mib.baselines.registry import contender_kwargs, make
+
+LEARNING_STARTS, BATCH = 64, 16
+AOT_EAGER = {"backend": "aot_eager", "fullgraph": True}
+# Tolerances: compiled and eager differ in rounding only (parameters by about 5e-7 after six steps); training moves
+# the parameters by more than 1e-3.
+RTOL, ATOL = 1e-4, 1e-5
+
+
+@pytest.fixture(scope="module", autouse=True)
+def same_random_draws():
+    """Inductor's code draws random numbers as eager does (same generator, same order)."""
+    with th._inductor.config.patch(fallback_random=True):
+        yield
+
+
+def schedule(progress_remaining: float) -> float:
+    return 1e-3 * progress_remaining
+
+
+def build(name: str, compile: bool | dict, **overrides) -> SAC:
+    """A contender on the tiny env whose buffer holds LEARNING_STARTS random steps, not yet trained."""
+    model = make(
+        name,
+        TinyMultimodalEnv(),
+        policy_kwargs={**tiny_policy_kwargs(name), **overrides.pop("policy_kwargs", {})},
+        learning_rate=schedule,
+        learning_starts=LEARNING_STARTS,
+        batch_size=BATCH,
+        buffer_size=500,
+        seed=0,
+        compile=compile,
+        **overrides,
+    )
+    model.learn(LEARNING_STARTS)  # collection only: SB3 trains once num_timesteps > learning_starts
+    return model
+
+
+def train(model: SAC, seed: int = 7) -> None:
+    """Six gradient steps in two train() calls, the learning rate changed between them (no recompilation allowed)."""
+    th.manual_seed(seed)
+    np.random.seed(seed)  # the host buffer's draws
+    model._current_progress_remaining = 1.0
+    model.train(3, BATCH)
+    model._current_progress_remaining = 0.5
+    with th.compiler.set_stance("fail_on_recompile") if model.compile else contextlib.nullcontext():
+        model.train(3, BATCH)
+
+
+def tensors(model: SAC) -> dict[str, th.Tensor]:
+    """Every parameter, buffer and optimizer state of the model."""
+    found = {f"policy.{name}": value for name, value in model.policy.state_dict().items()}
+    for index, optimizer in model._optimizers().items():
+        for param_index, state in optimizer.state_dict()["state"].items():
+            found.update({f"optimizer{index}.{param_index}.{key}": value for key, value in state.items()})
+    if model.log_ent_coef is not None:
+        found["log_ent_coef"] = model.log_ent_coef
+    return {name: value.detach().to("cpu", th.float32, copy=True) for name, value in found.items() if th.is_tensor(value)}
+
+
+def assert_close_tensors(actual: dict[str, th.Tensor], expected: dict[str, th.Tensor]) -> None:
+    assert actual.keys() == expected.keys()
+    for key, value in expected.items():
+        # Sums over the batch round differently in the traced backward: the tolerance scales with the tensor's size.
+        atol = max(ATOL, RTOL * value.abs().max().item())
+        th.testing.assert_close(actual[key], value, rtol=RTOL, atol=atol, msg=lambda m, key=key: f"{key}: {m}")
+
+
+def assert_same_training(name: str, compile: bool | dict, **overrides) -> None:
+    eager, compiled = build(name, False, **dict(overrides)), build(name, compile, **dict(overrides))
+    start = tensors(eager)
+    train(eager)
+    train(compiled)
+    assert compiled._compiled_update is not None and eager._compiled_update is None
+    after_eager = tensors(eager)
+    assert_close_tensors(tensors(compiled), after_eager)
+    moved = max((after_eager[key] - start[key]).abs().max().item() for key in start if key.startswith("policy."))
+    assert moved > 100 * ATOL, "the updates must move the parameters well beyond the tolerance"
+    # The same metrics, read once from the device.
+    logged_eager, logged_compiled = eager.logger.name_to_value, compiled.logger.name_to_value
+    metrics = [key for key in logged_eager if key.startswith("train/") and key != "train/n_updates"]
+    assert len(metrics) >= 5 and metrics == [key for key in logged_compiled if key in metrics]
+    for key in metrics:
+        assert logged_compiled[key] == pytest.approx(logged_eager[key], rel=1e-3, abs=1e-5), key
+
+
+def test_inductor_step_matches_eager_for_mib():
+    assert_same_training("mib", True)
+
+
+@pytest.mark.parametrize(
+    "name", ["mib_non_kl", "mib_non_loss", "mib_non_img", "mib_non_prop", "vanilla_sac", "drq_sac", "db_sac", "mummi_sac"]
+)
+def test_each_contender_compiles_to_one_graph_with_eager_numbers(name):
+    assert_same_training(name, AOT_EAGER)
+
+
+@pytest.mark.parametrize("name", ["mib", "drq_sac"])
+def test_the_actors_own_encoder_compiles_too(name):
+    assert_same_training(name, AOT_EAGER, policy_kwargs={"actor_encoder": "sac_ae"})
+
+
+def test_a_loaded_model_compiles_its_step_again_and_trains_as_eager(tmp_path):
+    model = build("mib", AOT_EAGER)
+    train(model)
+    model.save(tmp_path / "compiled.zip")
+    algorithm, _ = contender_kwargs("mib")
+    eager = algorithm.load(tmp_path / "compiled.zip", env=TinyMultimodalEnv(), compile=False)
+    compiled = algorithm.load(tmp_path / "compiled.zip", env=TinyMultimodalEnv(), compile=AOT_EAGER)
+    assert compiled._compiled_update is None  # nothing compiled is saved: the first train() builds it
+    for loaded in (eager, compiled):
+        loaded.set_logger(configure(None, []))
+        loaded.replay_buffer = model.replay_buffer
+        train(loaded, seed=11)
+    assert compiled._compiled_update is not None
+    assert_close_tensors(tensors(compiled), tensors(eager))
+
+
+def test_compile_refuses_sb3_policies():
+    with pytest.raises(ValueError, match="compile=False"):
+        SAC("MultiInputPolicy", TinyMultimodalEnv(), compile=True, buffer_size=100)
