@@ -137,8 +137,11 @@ def main() -> None:
     parser.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: torch's choice)")
     parser.add_argument("--compile", action="store_true", help="eager against compile=True, per contender")
     parser.add_argument("--methods", default=",".join(COMPILE_METHODS), help="contenders measured with --compile")
+    parser.add_argument("--tf32", choices=["default", "on", "off"], default="default", help="TF32 matmuls and convs on CUDA")
     parser.add_argument("--output", type=Path, default=None, help="JSON results (default: benchmarks/results/...)")
     args = parser.parse_args()
+    if args.tf32 != "default":
+        th.backends.cuda.matmul.allow_tf32 = th.backends.cudnn.allow_tf32 = args.tf32 == "on"
     if args.threads:
         th.set_num_threads(args.threads)
     device = "cuda" if args.device == "auto" and th.cuda.is_available() else ("cpu" if args.device == "auto" else args.device)
@@ -151,6 +154,7 @@ def main() -> None:
         "batch_size": args.batch_size,
         "timed_steps": args.steps,
         "rounds": args.rounds,
+        "tf32": {"matmul": th.backends.cuda.matmul.allow_tf32, "cudnn": th.backends.cudnn.allow_tf32},
         "torch": th.__version__,
         "stable_baselines3": stable_baselines3.__version__,
     }

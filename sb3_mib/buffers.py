@@ -26,7 +26,7 @@ try:
 except ImportError:  # pragma: no cover
     psutil = None
 
-__all__ = ["STORAGES", "FrameStackReplayBuffer", "frame_stack_memory_bytes", "replay_buffer_nbytes"]
+__all__ = ["STORAGES", "FrameStackReplayBuffer", "FrameStore", "frame_stack_memory_bytes", "replay_buffer_nbytes"]
 
 # Where sample() gathers its batches from (see FrameStackReplayBuffer's ``storage``).
 STORAGES = ("auto", "host", "device")
@@ -160,13 +160,11 @@ def replay_buffer_nbytes(buffer: Any) -> int:
     return total
 
 
-class FrameStackReplayBuffer(DictReplayBuffer):
+class FrameStore(DictReplayBuffer):
     """
-    Dict replay buffer that stores each rendered frame once and rebuilds frame stacks when sampling.
-
-    A drop-in ``replay_buffer_class`` for SB3's off-policy algorithms on Dict observations whose image keys are
-    frame stacks: ``(k * c, H, W)`` uint8, channel-first, frames stacked along the channel axis oldest first
-    (the newest frame is the last ``c`` channels). Non-image keys are stored per step as in ``DictReplayBuffer``.
+    The storage part of :class:`FrameStackReplayBuffer`: every frame once, the transitions' frame indices, ``add``
+    and which transitions are valid; ``sample`` is the subclass's. With ``storage="device"`` it also keeps a copy of
+    every array on ``device``, which ``add`` updates (one copy per array and step).
 
     Storage, per image key, with ``F`` the frame capacity (see ``min_episode_length``):
 
@@ -193,25 +191,7 @@ class FrameStackReplayBuffer(DictReplayBuffer):
     Every ``add`` checks that ``next_obs``'s older frames are ``obs``'s newer frames and raises if not: an env that
     stacks differently (another ``k``, newest first, no stacking) is an error, never a silent mix.
 
-    :param buffer_size: Max number of transitions in the buffer (over all envs, as SB3)
-    :param observation_space: Observation space (``spaces.Dict``)
-    :param action_space: Action space
-    :param device: PyTorch device to which the values will be converted
-    :param n_envs: Number of parallel environments
-    :param optimize_memory_usage: must be False: this buffer is memory-optimised by design, and SB3's flag makes
-        ``learn()`` mark the last stored transition as terminal (SB3 issue #46)
-    :param handle_timeout_termination: Handle timeout termination (due to timelimit) separately and treat the task
-        as infinite horizon task, as SB3 (https://github.com/DLR-RM/stable-baselines3/issues/284)
-    :param frame_stack: frames per stack of the image keys: an int for every uint8 image key of the space, or a
-        dict ``{key: k}`` naming the image keys (the others are stored per step). Must match the env's stacking.
-    :param min_episode_length: episode length (agent steps) down to which no transition is ever lost; it sizes the
-        frame store's reserve for the first stacks of episodes (``k * (ceil(buffer_size / L) + 1)`` frames per env).
-    :param storage: where ``sample`` draws its indices and gathers its batches. ``"host"``: numpy, then one copy of
-        the batch to ``device`` (through pinned memory, without blocking, when ``device`` is CUDA). ``"device"``: a
-        copy of every array on ``device``, kept up to date by ``add`` (one copy per array and step), so that a batch
-        is drawn and gathered there: all the host sends is the ``n_envs`` counts of valid transitions. ``"auto"`` (default):
-        ``"device"`` when ``device`` is CUDA and the arrays fit in its free memory with 4 GiB to spare, else
-        ``"host"``. The numpy arrays stay the reference in every case (``add``'s checks, pickling).
+    Its arguments are :class:`FrameStackReplayBuffer`'s but ``optimize_memory_usage``.
     """
 
     observation_space: spaces.Dict
@@ -223,7 +203,6 @@ class FrameStackReplayBuffer(DictReplayBuffer):
         action_space: spaces.Space,
         device: th.device | str = "auto",
         n_envs: int = 1,
-        optimize_memory_usage: bool = False,
         handle_timeout_termination: bool = True,
         frame_stack: int | Mapping[str, int] = 3,
         min_episode_length: int = 250,
@@ -233,11 +212,6 @@ class FrameStackReplayBuffer(DictReplayBuffer):
             raise ValueError(f"storage must be one of {STORAGES}, got {storage!r}")
         if not isinstance(observation_space, spaces.Dict):
             raise TypeError(f"{type(self).__name__} needs a Dict observation space, got {observation_space}")
-        if optimize_memory_usage:
-            raise ValueError(
-                f"{type(self).__name__} always stores each frame once: leave optimize_memory_usage=False "
-                "(SB3's flag would also mark the last stored transition as terminal on learn(), SB3 issue #46)."
-            )
         # Skip DictReplayBuffer.__init__, which would allocate full image arrays (as SB3's DictReplayBuffer skips
         # ReplayBuffer.__init__)
         super(ReplayBuffer, self).__init__(buffer_size, observation_space, action_space, device, n_envs=n_envs)
@@ -291,10 +265,14 @@ class FrameStackReplayBuffer(DictReplayBuffer):
         return arrays
 
     def _mirror(self) -> dict[str, th.Tensor]:
-        """The device copy of every array, (re)built from the numpy arrays when missing or on another device."""
+        """The device copy of every array, (re)built from the numpy arrays when missing or on another device, plus
+        ``n_valid`` and ``newest`` (the slot of the newest transition): all a draw on the device reads."""
         # SB3 may move a loaded buffer to another device (load_replay_buffer sets ``device``): rebuild there.
         if self._device_arrays is None or self._mirror_device != self.device:
-            self._device_arrays = {name: th.as_tensor(array).to(self.device) for name, array in self._host_arrays().items()}
+            arrays = {**self._host_arrays(), "n_valid": self.n_valid, "newest": np.array((self.pos - 1) % self.buffer_size)}
+            self._device_arrays = {name: th.as_tensor(array).to(self.device) for name, array in arrays.items()}
+            for tensor in self._device_arrays.values():
+                th._dynamo.mark_static_address(tensor)  # a CUDA graph reads them in place, never copies them
             self._mirror_device = self.device
         return self._device_arrays
 
@@ -311,6 +289,11 @@ class FrameStackReplayBuffer(DictReplayBuffer):
             if not name.startswith("frames/"):
                 mirror[name][pos] = th.as_tensor(array[pos]).to(self.device)
 
+    def _mirror_counts(self) -> None:
+        mirror = self._mirror()
+        mirror["n_valid"].copy_(th.as_tensor(self.n_valid))
+        mirror["newest"].fill_((self.pos - 1) % self.buffer_size)
+
     def _reset_streams(self) -> None:
         # Frames written so far per key and env (absolute, never wrapped), which env must start a new stack,
         # and how many of the newest transitions of each env can be sampled
@@ -322,6 +305,7 @@ class FrameStackReplayBuffer(DictReplayBuffer):
         """Empty the buffer."""
         super().reset()
         self._reset_streams()
+        self._device_arrays = None
 
     @property
     def nbytes(self) -> int:
@@ -410,6 +394,8 @@ class FrameStackReplayBuffer(DictReplayBuffer):
             self.full = True
             self.pos = 0
         self._update_valid(pos)
+        if self.storage == "device":
+            self._mirror_counts()
 
     def _last_stack(self, key: str, env_idx: int) -> np.ndarray:
         # The newest k frames of an env: the previous transition's next_obs stack
@@ -442,6 +428,105 @@ class FrameStackReplayBuffer(DictReplayBuffer):
         return age < self.n_valid[np.asarray(env_indices)]
 
     def sample(self, batch_size: int, env: VecNormalize | None = None) -> DictReplayBufferSamples:  # type: ignore[override]
+        raise NotImplementedError("FrameStore only stores transitions: FrameStackReplayBuffer samples them.")
+
+    def __getstate__(self) -> dict[str, Any]:
+        # Pickle only what was written: a buffer saved before it is full stays small on disk; the device copy is
+        # rebuilt from the numpy arrays on first use
+        state = self.__dict__.copy()
+        state["_device_arrays"] = None
+        used = self.buffer_size if self.full else self.pos
+        state["_shapes"] = {}
+        for name in ("observations", "next_observations", "frames", "stack_starts"):
+            trimmed = {}
+            for key, array in state[name].items():
+                keep = min(int(self.frames_written[key].max()), len(array)) if name == "frames" else used
+                state["_shapes"][(name, key)] = array.shape
+                trimmed[key] = array[:keep]
+            state[name] = trimmed
+        for name in ("actions", "rewards", "dones", "timeouts"):
+            state["_shapes"][(name, None)] = state[name].shape
+            state[name] = state[name][:used]
+        return state
+
+    def __setstate__(self, state: dict[str, Any]) -> None:
+        shapes = state.pop("_shapes")
+        for (name, key), shape in shapes.items():
+            stored = state[name] if key is None else state[name][key]
+            array = np.zeros(shape, dtype=stored.dtype)
+            array[: len(stored)] = stored
+            if key is None:
+                state[name] = array
+            else:
+                state[name][key] = array
+        state.setdefault("storage", "host")  # buffers pickled before the device storage existed
+        state.setdefault("_device_arrays", None)
+        self.__dict__.update(state)
+
+
+class FrameStackReplayBuffer(FrameStore):
+    """
+    Dict replay buffer that stores each rendered frame once and rebuilds frame stacks when sampling.
+
+    A drop-in ``replay_buffer_class`` for SB3's off-policy algorithms on Dict observations whose image keys are
+    frame stacks: ``(k * c, H, W)`` uint8, channel-first, frames stacked along the channel axis oldest first
+    (the newest frame is the last ``c`` channels). Non-image keys are stored per step as in ``DictReplayBuffer``.
+    How it stores them is :class:`FrameStore`'s; this class draws and gathers the batches: uniformly among the valid
+    transitions, from the numpy arrays (``storage="host"``) or from their copy on the device (``"device"``), with the
+    same batch for the same indices either way.
+
+    :param buffer_size: Max number of transitions in the buffer (over all envs, as SB3)
+    :param observation_space: Observation space (``spaces.Dict``)
+    :param action_space: Action space
+    :param device: PyTorch device to which the values will be converted
+    :param n_envs: Number of parallel environments
+    :param optimize_memory_usage: must be False: this buffer is memory-optimised by design, and SB3's flag makes
+        ``learn()`` mark the last stored transition as terminal (SB3 issue #46)
+    :param handle_timeout_termination: Handle timeout termination (due to timelimit) separately and treat the task
+        as infinite horizon task, as SB3 (https://github.com/DLR-RM/stable-baselines3/issues/284)
+    :param frame_stack: frames per stack of the image keys: an int for every uint8 image key of the space, or a
+        dict ``{key: k}`` naming the image keys (the others are stored per step). Must match the env's stacking.
+    :param min_episode_length: episode length (agent steps) down to which no transition is ever lost; it sizes the
+        frame store's reserve for the first stacks of episodes (``k * (ceil(buffer_size / L) + 1)`` frames per env).
+    :param storage: where ``sample`` draws its indices and gathers its batches. ``"host"``: numpy, then one copy of
+        the batch to ``device`` (through pinned memory, without blocking, when ``device`` is CUDA). ``"device"``: a
+        copy of every array on ``device``, kept up to date by ``add`` (one copy per array and step, and the counts of
+        valid transitions), so that a batch is drawn and gathered there without reading anything on the host.
+        ``"auto"`` (default): ``"device"`` when ``device`` is CUDA and the arrays fit in its free memory with 4 GiB to
+        spare, else ``"host"``. The numpy arrays stay the reference in every case (``add``'s checks, pickling).
+    """
+
+    def __init__(
+        self,
+        buffer_size: int,
+        observation_space: spaces.Dict,
+        action_space: spaces.Space,
+        device: th.device | str = "auto",
+        n_envs: int = 1,
+        optimize_memory_usage: bool = False,
+        handle_timeout_termination: bool = True,
+        frame_stack: int | Mapping[str, int] = 3,
+        min_episode_length: int = 250,
+        storage: str = "auto",
+    ):
+        if optimize_memory_usage:
+            raise ValueError(
+                f"{type(self).__name__} always stores each frame once: leave optimize_memory_usage=False "
+                "(SB3's flag would also mark the last stored transition as terminal on learn(), SB3 issue #46)."
+            )
+        super().__init__(
+            buffer_size,
+            observation_space,
+            action_space,
+            device,
+            n_envs=n_envs,
+            handle_timeout_termination=handle_timeout_termination,
+            frame_stack=frame_stack,
+            min_episode_length=min_episode_length,
+            storage=storage,
+        )
+
+    def sample(self, batch_size: int, env: VecNormalize | None = None) -> DictReplayBufferSamples:  # type: ignore[override]
         """
         Sample transitions uniformly among the valid ones (all of them, unless frames were overwritten).
 
@@ -453,7 +538,9 @@ class FrameStackReplayBuffer(DictReplayBuffer):
         if total == 0:
             raise ValueError("Cannot sample from an empty replay buffer")
         if self.storage == "device":
-            return self._sample_on_device(batch_size, total, env)
+            if env is not None:
+                raise ValueError("storage='device' gathers on the device and cannot apply VecNormalize: use storage='host'")
+            return self.draw(batch_size)
         flat = np.random.randint(0, total, size=batch_size)
         ends = np.cumsum(self.n_valid)
         env_indices = np.searchsorted(ends, flat, side="right")
@@ -461,15 +548,24 @@ class FrameStackReplayBuffer(DictReplayBuffer):
         batch_inds = (self.pos - 1 - age) % self.buffer_size
         return self._get_samples(batch_inds, env=env, env_indices=env_indices)
 
-    def _sample_on_device(self, batch_size: int, total: int, env: VecNormalize | None) -> DictReplayBufferSamples:
-        # The same draw as the host path (uniform over the valid transitions), with torch's RNG on the device.
-        flat = th.randint(0, total, (batch_size,), device=self.device)
-        n_valid = th.as_tensor(self.n_valid).to(self.device)  # n_envs numbers
+    def draw(self, batch_size: int) -> DictReplayBufferSamples:
+        """
+        ``sample`` from the device copy (``storage="device"``), reading no value on the host: a compiled gradient step
+        holds the draw and the gather in its graph (``sb3_mib.SAC(compile=True)``). The buffer must not be empty.
+
+        :param batch_size: Number of element to sample
+        :return: a batch on ``device``, uniform over the valid transitions as the host path's
+        """
+        mirror = self._mirror()
+        n_valid = mirror["n_valid"]
         ends = th.cumsum(n_valid, dim=0)
+        total = ends[-1]
+        # Uniform integers in [0, total) from a tensor bound (randint's bound would be a host number).
+        flat = th.minimum((th.rand(batch_size, device=self.device) * total).long(), total - 1)
         env_indices = th.searchsorted(ends, flat, right=True)
         age = flat - (ends[env_indices] - n_valid[env_indices])
-        batch_inds = (self.pos - 1 - age) % self.buffer_size
-        return self._gather_on_device(batch_inds, env_indices, env)
+        batch_inds = (mirror["newest"] - age) % self.buffer_size
+        return self._gather_on_device(batch_inds, env_indices)
 
     def _gather_on_device(
         self, batch_inds: th.Tensor, env_indices: th.Tensor, env: VecNormalize | None = None
@@ -557,36 +653,3 @@ class FrameStackReplayBuffer(DictReplayBuffer):
                 self._normalize_reward(self.rewards[batch_inds, env_indices].reshape(-1, 1), env), copy=False
             ),
         )
-
-    def __getstate__(self) -> dict[str, Any]:
-        # Pickle only what was written: a buffer saved before it is full stays small on disk; the device copy is
-        # rebuilt from the numpy arrays on first use
-        state = self.__dict__.copy()
-        state["_device_arrays"] = None
-        used = self.buffer_size if self.full else self.pos
-        state["_shapes"] = {}
-        for name in ("observations", "next_observations", "frames", "stack_starts"):
-            trimmed = {}
-            for key, array in state[name].items():
-                keep = min(int(self.frames_written[key].max()), len(array)) if name == "frames" else used
-                state["_shapes"][(name, key)] = array.shape
-                trimmed[key] = array[:keep]
-            state[name] = trimmed
-        for name in ("actions", "rewards", "dones", "timeouts"):
-            state["_shapes"][(name, None)] = state[name].shape
-            state[name] = state[name][:used]
-        return state
-
-    def __setstate__(self, state: dict[str, Any]) -> None:
-        shapes = state.pop("_shapes")
-        for (name, key), shape in shapes.items():
-            stored = state[name] if key is None else state[name][key]
-            array = np.zeros(shape, dtype=stored.dtype)
-            array[: len(stored)] = stored
-            if key is None:
-                state[name] = array
-            else:
-                state[name][key] = array
-        state.setdefault("storage", "host")  # buffers pickled before the device storage existed
-        state.setdefault("_device_arrays", None)
-        self.__dict__.update(state)

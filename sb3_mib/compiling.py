@@ -133,11 +133,15 @@ def compile_step(step: F, device: th.device, options: dict[str, Any] | None = No
     options = {"mode": "reduce-overhead" if cuda else None, "dynamic": False, **(options or {})}
     compiled = th.compile(_own_code(step), **options)
 
+    # Past the recompile limit Dynamo would run the step eagerly without a word: fail instead. (Older torch versions
+    # lack trace_autograd_ops: their graph breaks at each autograd.grad, and the step still gives the same numbers.)
+    wanted: dict[str, Any] = {"trace_autograd_ops": True, "fail_on_recompile_limit_hit": True}
+    settings = {name: value for name, value in wanted.items() if hasattr(th._dynamo.config, name)}
+
     def run(*args: Any, **kwargs: Any) -> Any:
         if cuda:
             th.compiler.cudagraph_mark_step_begin()
-        # Past the recompile limit Dynamo would run the step eagerly without a word: fail instead.
-        with th._dynamo.config.patch(trace_autograd_ops=True, fail_on_recompile_limit_hit=True):
+        with th._dynamo.config.patch(settings):
             return compiled(*args, **kwargs)
 
     return run  # type: ignore[return-value]

@@ -102,8 +102,9 @@ def assert_same_training(name: str, compile: bool | dict, **overrides) -> None:
         assert logged_compiled[key] == pytest.approx(logged_eager[key], rel=1e-3, abs=1e-5), key
 
 
-def test_inductor_step_matches_eager_for_mib():
-    assert_same_training("mib", True)
+@pytest.mark.parametrize("storage", ["host", "device"])  # "device": the draw and gather inside the graph (the GPU's)
+def test_inductor_step_matches_eager_for_mib(storage):
+    assert_same_training("mib", True, replay_buffer_kwargs={"storage": storage})
 
 
 @pytest.mark.parametrize(

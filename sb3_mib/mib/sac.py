@@ -277,10 +277,8 @@ class SAC(SB3SAC):
         metrics = self._begin_train()
         for gradient_step in range(gradient_steps):
             step = self._n_updates + gradient_step
-            data = self.replay_buffer.sample(batch_size, env=self._vec_normalize_env)  # type: ignore[union-attr]
-            assert isinstance(data, DictReplayBufferSamples)
             update_actor, update_targets = step % self.actor_update_interval == 0, step % self.target_update_interval == 0
-            for name, value in self._gradient_step(data, update_actor, update_targets).items():
+            for name, value in self._gradient_step(batch_size, update_actor, update_targets).items():
                 metrics[name].append(value)
         self._end_train(gradient_steps, metrics)
 
@@ -334,20 +332,38 @@ class SAC(SB3SAC):
             self._learning_rate.fill_(self.lr_schedule(self._current_progress_remaining))  # no recompilation, no sync
         return defaultdict(list)
 
-    def _gradient_step(self, data: DictReplayBufferSamples, update_actor: bool, update_targets: bool) -> dict[str, th.Tensor]:
-        """:meth:`_update`, eager or compiled (``compile=True``)."""
+    def _gradient_step(self, batch_size: int, update_actor: bool, update_targets: bool) -> dict[str, th.Tensor]:
+        """Sample a minibatch and run :meth:`_update` on it, eager or compiled (``compile=True``).
+
+        A buffer whose frames live on the device draws the minibatch inside the step, and so inside its compiled
+        graph (``FrameStackReplayBuffer.draw``); any other buffer samples on the host first.
+        """
+        buffer = self.replay_buffer
+        draws_in_step = isinstance(buffer, FrameStackReplayBuffer) and buffer.storage == "device"
+        data = None if draws_in_step else buffer.sample(batch_size, env=self._vec_normalize_env)  # type: ignore[union-attr]
+        assert data is None or isinstance(data, DictReplayBufferSamples)
         if self._compiled_update is None:
-            return self._update(data, update_actor, update_targets)
-        values, names = self._compiled_update(data, update_actor, update_targets)
+            return self._sampled_update(data, batch_size, update_actor, update_targets)
+        values, names = self._compiled_update(data, batch_size, update_actor, update_targets)
         if self.device.type == "cuda":
             values = values.clone()  # the next CUDA-graph replay overwrites its outputs
         return dict(zip(names, values, strict=True))
 
+    def _sampled_update(
+        self, data: DictReplayBufferSamples | None, batch_size: int, update_actor: bool, update_targets: bool
+    ) -> dict[str, th.Tensor]:
+        if data is None:
+            if self._vec_normalize_env is not None:
+                raise ValueError("A replay buffer on the device cannot apply VecNormalize: use storage='host'.")
+            assert isinstance(self.replay_buffer, FrameStackReplayBuffer)
+            data = self.replay_buffer.draw(batch_size)
+        return self._update(data, update_actor, update_targets)
+
     def _stacked_update(
-        self, data: DictReplayBufferSamples, update_actor: bool, update_targets: bool
+        self, data: DictReplayBufferSamples | None, batch_size: int, update_actor: bool, update_targets: bool
     ) -> tuple[th.Tensor, tuple[str, ...]]:
         # What gets compiled: the metrics leave the graph as one tensor (one output to copy out of a CUDA graph).
-        metrics = self._update(data, update_actor, update_targets)
+        metrics = self._sampled_update(data, batch_size, update_actor, update_targets)
         return th.stack([value.float().reshape(()) for value in metrics.values()]), tuple(metrics)
 
     def _optimizers(self) -> dict[str, th.optim.Optimizer]:

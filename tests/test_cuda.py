@@ -1,0 +1,50 @@
+"""The fast path on a GPU: CUDA graphs give eager's numbers, the GPU-resident buffer the host buffer's batches.
+
+Skipped without CUDA (CI has none); ``benchmarks/gpu_check.py`` runs them on the first GPU at hand.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch as th
+from test_buffers import fake_stream, fill, make_spaces
+from test_compile import assert_same_training
+
+from sb3_mib.buffers import FrameStackReplayBuffer
+
+pytestmark = pytest.mark.skipif(not th.cuda.is_available(), reason="needs a CUDA device")
+
+
+@pytest.fixture(autouse=True)
+def full_precision_matmuls():
+    """Eager and compiled compared without TF32 (its rounding alone exceeds the tolerance)."""
+    matmul, cudnn = th.backends.cuda.matmul.allow_tf32, th.backends.cudnn.allow_tf32
+    th.backends.cuda.matmul.allow_tf32 = th.backends.cudnn.allow_tf32 = False
+    yield
+    th.backends.cuda.matmul.allow_tf32, th.backends.cudnn.allow_tf32 = matmul, cudnn
+
+
+@pytest.mark.parametrize("name", ["mib", "drq_sac"])
+def test_cuda_graph_step_matches_eager(name):
+    assert_same_training(name, True, device="cuda")  # compile=True on CUDA: inductor, "reduce-overhead"
+
+
+@pytest.mark.parametrize("n_envs", [1, 2])
+def test_gpu_resident_buffer_gives_the_host_buffers_batches(n_envs):
+    obs_space, action_space = make_spaces()
+    on_gpu = FrameStackReplayBuffer(20 * n_envs, obs_space, action_space, device="cuda", n_envs=n_envs, min_episode_length=1)
+    on_host = FrameStackReplayBuffer(20 * n_envs, obs_space, action_space, device="cpu", n_envs=n_envs, min_episode_length=1)
+    assert on_gpu.storage == "device" and on_host.storage == "host"  # "auto": the GPU when the buffer fits
+    fill((on_gpu, on_host), fake_stream(75, n_envs))
+    batch_inds = np.tile(np.arange(20), 4 * n_envs)
+    env_indices = np.random.default_rng(0).integers(0, n_envs, len(batch_inds))
+    valid = on_host.valid_mask(batch_inds, env_indices)
+    gpu, host = (b._get_samples(batch_inds[valid], env_indices=env_indices[valid]) for b in (on_gpu, on_host))
+    for field in ("actions", "rewards", "dones"):
+        assert getattr(gpu, field).is_cuda and th.equal(getattr(gpu, field).cpu(), getattr(host, field))
+    for key in host.observations:
+        assert th.equal(gpu.observations[key].cpu(), host.observations[key])
+        assert th.equal(gpu.next_observations[key].cpu(), host.next_observations[key])
+    sampled = on_gpu.sample(64)  # indices drawn on the GPU
+    assert sampled.observations["image"].is_cuda and sampled.observations["image"].dtype == th.uint8
