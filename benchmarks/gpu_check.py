@@ -19,6 +19,9 @@ pytest gets the rest as wheels, fetched beforehand where the registries are reac
     # there, from the repository's root, with .whl carried along:
     python3 -m pip install -q --no-index --no-deps --target /tmp/site .whl/*.whl && export PYTHONPATH=/tmp/site:$PWD
     python3 benchmarks/gpu_check.py --out "$OUT"
+
+Without a GPU, ``--smoke`` runs every step shrunk on the CPU (about 4 minutes on two cores): it checks the script
+itself, and its figures measure nothing.
 """
 
 from __future__ import annotations
@@ -32,8 +35,12 @@ import time
 from pathlib import Path
 
 import torch as th
+from stable_baselines3.common.callbacks import BaseCallback
 
 ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT))  # run from a checkout without installing it (PYTHONPATH may hold only the wheels)
+import sb3_mib  # noqa: E402  (registers the env ids, also in SubprocVecEnv's workers, which import this module)
+
 BENCHMARKS = ROOT / "benchmarks"
 
 
@@ -61,7 +68,6 @@ def renderer() -> str:
     """GL_RENDERER of MuJoCo's offscreen context, as an env of ours sees it."""
     import gymnasium as gym
 
-    import sb3_mib  # noqa: F401
     from sb3_mib.envs.rendering import gl_renderer
 
     env = gym.make("sb3_mib/HurdleWalkerWalk-v0")
@@ -72,26 +78,39 @@ def renderer() -> str:
         env.close()
 
 
-def train(out: Path, agent_steps: int, n_envs: int) -> None:
-    """The fast-path MIB run: compiled, n_envs envs in subprocesses, one gradient step per transition."""
+class StopAfter(BaseCallback):
+    """Ends training after ``seconds``, so that the run leaves its files within the check's time."""
+
+    def __init__(self, seconds: float):
+        super().__init__()
+        self.deadline = time.monotonic() + seconds
+
+    def _on_step(self) -> bool:
+        return time.monotonic() < self.deadline
+
+
+def train(out: Path, agent_steps: int, n_envs: int, seconds: float, smoke: bool = False) -> None:
+    """The fast-path MIB run: compiled, n_envs envs in subprocesses, one gradient step per transition, for
+    ``agent_steps`` or ``seconds``, whichever ends first (``smoke``: eager, 100 random steps, small images, so that
+    a CPU gets through it)."""
     import numpy as np
-    from stable_baselines3.common.callbacks import EvalCallback
+    from stable_baselines3.common.callbacks import CallbackList, EvalCallback
     from stable_baselines3.common.env_util import make_vec_env
     from stable_baselines3.common.logger import configure
     from stable_baselines3.common.vec_env import SubprocVecEnv
 
-    import sb3_mib
-
-    env = make_vec_env("sb3_mib/HurdleWalkerWalk-v0", n_envs=n_envs, seed=0, vec_env_cls=SubprocVecEnv)
-    eval_env = make_vec_env("sb3_mib/HurdleWalkerWalk-v0", n_envs=1, seed=1000)
-    model = sb3_mib.SAC("MIBPolicy", env, gradient_steps=-1, compile=True, seed=0)
+    env_kwargs = {"image_size": 48, "render_quality": "fast"} if smoke else {}
+    env = make_vec_env("sb3_mib/HurdleWalkerWalk-v0", n_envs=n_envs, seed=0, vec_env_cls=SubprocVecEnv, env_kwargs=env_kwargs)
+    eval_env = make_vec_env("sb3_mib/HurdleWalkerWalk-v0", n_envs=1, seed=1000, env_kwargs=env_kwargs)
+    settings = {"compile": False, "learning_starts": 100, "batch_size": 32} if smoke else {"compile": True}
+    model = sb3_mib.SAC("MIBPolicy", env, gradient_steps=-1, seed=0, **settings)
     model.set_logger(configure(str(out / "train_log"), ["csv"]))
     evaluate = EvalCallback(
         eval_env, eval_freq=max(agent_steps // 4 // n_envs, 1), n_eval_episodes=3, log_path=str(out / "eval")
     )
     started = time.perf_counter()
-    model.learn(agent_steps, callback=evaluate, log_interval=1)
-    print(f"trained {agent_steps} agent steps in {time.perf_counter() - started:.0f} s")
+    model.learn(agent_steps, callback=CallbackList([evaluate, StopAfter(seconds)]), log_interval=1)
+    print(f"trained {model.num_timesteps} of {agent_steps} agent steps in {time.perf_counter() - started:.0f} s")
     env.close()
     eval_env.close()
     os.replace(out / "train_log" / "progress.csv", out / "training_progress.csv")
@@ -116,9 +135,53 @@ def train(out: Path, agent_steps: int, n_envs: int) -> None:
         if name in progress:
             axis.plot(progress["time/total_timesteps"] * 2, progress[name])
         axis.set(title=name, xlabel="environment steps")
-    figure.suptitle(f"MIB, Hurdle Walker Walk, fast path on {th.cuda.get_device_name(0)}")
+    where = th.cuda.get_device_name(0) if th.cuda.is_available() else "cpu (smoke test)"
+    figure.suptitle(f"MIB, Hurdle Walker Walk, fast path on {where}")
     figure.tight_layout()
     figure.savefig(out / "training_curves.png", dpi=110)
+
+
+def plan(args: argparse.Namespace, python: str, device: str) -> list[tuple[str, list[str], float]]:
+    """The steps: (name, command, seconds allowed). ``--smoke`` shrinks every one to check the script on a CPU."""
+    smoke = args.smoke
+    timing = ["--steps", "1", "--rounds", "1"] if smoke else ["--steps", "50", "--rounds", "3"]
+    methods = "mib" if smoke else "mib,mib_non_loss"
+    throughput = ["--profile", "cpu-small", "--n-envs", "2", "--modes", "eager"] if smoke else ["--profile", "paper"]
+    steps: list[tuple[str, list[str], float]] = [
+        ("cuda_tests", [python, "-m", "pytest", "-q", "-p", "no:cacheprovider", "tests/test_cuda.py"], 120),
+        (
+            "training_throughput",
+            [
+                *(python, "benchmarks/training_throughput.py", "--device", device, *throughput),
+                *("--output", str(args.out / "training_throughput.json")),
+            ],
+            150,
+        ),
+        (
+            "update_throughput",
+            [
+                *(python, "benchmarks/update_throughput.py", "--compile", "--device", device, "--methods", methods),
+                *timing,
+                *("--output", str(args.out / "update_throughput.json")),
+            ],
+            90,
+        ),
+    ]
+    # TF32 (PyTorch's defaults: convolutions on, matmuls off): the eager MIB update with both on against both off.
+    for setting in ("off", "on"):
+        command = [python, "benchmarks/update_throughput.py", "--device", device, *timing, "--tf32", setting]
+        steps.append((f"tf32_{setting}", [*command, "--output", str(args.out / f"tf32_{setting}.json")], 35))
+    steps.append(
+        (
+            "fast_path_training",
+            [
+                *(python, __file__, "--train-only", "--out", str(args.out), "--train-steps", str(args.train_steps)),
+                *("--n-envs", str(args.n_envs), *(["--smoke"] if smoke else [])),
+            ],
+            120,
+        )
+    )
+    return steps
 
 
 def main() -> None:
@@ -127,24 +190,28 @@ def main() -> None:
     parser.add_argument("--minutes", type=float, default=8.0, help="the whole run's limit")
     parser.add_argument("--train-steps", type=int, default=20_000, help="agent steps of the fast-path training")
     parser.add_argument("--n-envs", type=int, default=8)
+    parser.add_argument("--train-seconds", type=float, default=120.0, help=argparse.SUPPRESS)
+    parser.add_argument(
+        "--smoke", action="store_true", help="without CUDA, every step shrunk: checks this script, measures nothing"
+    )
     parser.add_argument("--train-only", action="store_true", help=argparse.SUPPRESS)  # the training step's subprocess
     args = parser.parse_args()
-    if not th.cuda.is_available():
+    if not th.cuda.is_available() and not args.smoke:
         print(f"gpu_check: no CUDA device here (torch {th.__version__}, CUDA {th.version.cuda}): nothing to check.")
         print("Run it on a GPU machine (see this script's docstring for one without internet).")
         return
+    device = "cuda" if th.cuda.is_available() else "cpu"
     os.environ.setdefault("MUJOCO_GL", "egl")
     args.out.mkdir(parents=True, exist_ok=True)
     if args.train_only:
-        train(args.out, args.train_steps, args.n_envs)
+        train(args.out, args.train_steps, args.n_envs, args.train_seconds, smoke=args.smoke)
         return
 
     deadline = time.monotonic() + 60 * args.minutes
     log = args.out / "log.txt"
     log.write_text("")
-    python = sys.executable
     summary: dict = {
-        "gpu": th.cuda.get_device_name(0),
+        "device": th.cuda.get_device_name(0) if device == "cuda" else "cpu (--smoke: these figures measure nothing)",
         "torch": th.__version__,
         "cuda": th.version.cuda,
         "tf32_defaults": {"matmul": th.backends.cuda.matmul.allow_tf32, "cudnn": th.backends.cudnn.allow_tf32},
@@ -154,45 +221,18 @@ def main() -> None:
         summary["gl_renderer"] = renderer()
     except Exception as error:  # reported, not fatal: the benchmarks say how slow a software renderer makes them
         summary["gl_renderer"] = f"unavailable: {error!r}"
-    print(f"gpu_check on {summary['gpu']}, torch {summary['torch']}, GL renderer {summary['gl_renderer']}", flush=True)
+    print(f"gpu_check on {summary['device']}, torch {summary['torch']}, GL renderer {summary['gl_renderer']}", flush=True)
 
-    scratch = args.out / "tf32.json"
-    steps = [
-        ("cuda_tests", [python, "-m", "pytest", "-q", "-p", "no:cacheprovider", "tests/test_cuda.py"], 120),
-        (
-            "update_throughput",
-            [
-                *(python, "benchmarks/update_throughput.py", "--compile", "--device", "cuda", "--methods", "mib,mib_non_loss"),
-                *("--steps", "50", "--rounds", "3", "--output", str(args.out / "update_throughput.json")),
-            ],
-            150,
-        ),
-        (
-            "training_throughput",
-            [
-                *(python, "benchmarks/training_throughput.py", "--profile", "paper", "--device", "cuda"),
-                *("--output", str(args.out / "training_throughput.json")),
-            ],
-            210,
-        ),
-        (
-            "fast_path_training",
-            [
-                *(python, __file__, "--train-only", "--out", str(args.out), "--train-steps", str(args.train_steps)),
-                *("--n-envs", str(args.n_envs)),
-            ],
-            180,
-        ),
-    ]
-    for name, command, budget in steps:
+    for name, command, budget in plan(args, sys.executable, device):
+        if name == "fast_path_training":  # trains for what is left, less the time to write its files
+            command = [*command, "--train-seconds", f"{max(deadline - time.monotonic() - 40, 10):.0f}"]
         run_step(name, command, budget, deadline, log, summary)
-    # TF32 (PyTorch's defaults: convolutions on, matmuls off): the eager MIB update with both on against both off.
-    tf32: dict[str, float] = {}
+    tf32 = {}
     for setting in ("off", "on"):
-        command = [python, "benchmarks/update_throughput.py", "--device", "cuda", "--steps", "50", "--rounds", "3"]
-        if run_step(f"tf32_{setting}", [*command, "--tf32", setting, "--output", str(scratch)], 60, deadline, log, summary):
-            tf32[setting] = json.loads(scratch.read_text())["steps_per_second"]["a_mib"]
-    scratch.unlink(missing_ok=True)
+        path = args.out / f"tf32_{setting}.json"
+        if path.exists():
+            tf32[setting] = json.loads(path.read_text())["steps_per_second"]["a_mib"]
+            path.unlink()  # the figure goes to the summary: the folder keeps to 8 files
     if len(tf32) == 2:
         summary["tf32_eager_mib_steps_per_second"] = {**tf32, "on_over_off": tf32["on"] / tf32["off"]}
     for name in ("update_throughput", "training_throughput"):

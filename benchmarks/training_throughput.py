@@ -4,14 +4,15 @@ one env against several in subprocesses, side by side in one run (issue 11).
 Paper settings: Hurdle Walker Walk, 84x84 egocentric image, 3 frames, batch 128, the paper's networks, the
 frame-once replay buffer (on the GPU when it fits), one gradient step per collected transition
 (``gradient_steps=-1``: with ``n_envs`` envs, ``n_envs`` steps per collection). Each variant trains past
-``learning_starts`` and a warm-up (which holds the compilation), then is timed over a fixed window of agent steps.
+``learning_starts`` and a warm-up (which holds the compilation); then the variants take turns, ``--rounds`` times, at
+training for a fixed number of agent steps, and each keeps its median rate.
 
 Variants: {eager, compiled} x {n_envs 1, n_envs 8 in SubprocVecEnv}. From each rate the benchmark projects the
 minutes one paper run of each task would take (its environment steps over the action repeat, at the measured
 rate of Hurdle Walker Walk: the other tasks' envs cost about the same on a CPU renderer, less on a GPU).
 
 Profiles: ``cpu-small`` (a short window, a 5K buffer: the CPU figures) and ``paper`` (the GPU's: 1000 random
-steps, a 100K buffer, 2000 timed agent steps).
+steps, a 100K buffer, 1200 timed agent steps per variant).
 
     MUJOCO_GL=egl python benchmarks/training_throughput.py --profile cpu-small
     python benchmarks/training_throughput.py --profile paper --device cuda
@@ -30,7 +31,6 @@ from pathlib import Path
 import numpy as np
 import stable_baselines3
 import torch as th
-from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.env_util import make_vec_env
 from stable_baselines3.common.logger import configure
 from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv
@@ -47,41 +47,13 @@ PAPER_ENV_STEPS = {
     "AntEmpty-v0": 500_000,
 }
 PROFILES = {
-    "cpu-small": {"learning_starts": 256, "buffer_size": 5_000, "warmup": 16, "window": 48},
-    "paper": {"learning_starts": 1_000, "buffer_size": 100_000, "warmup": 400, "window": 2_000},
+    "cpu-small": {"learning_starts": 256, "buffer_size": 5_000, "warmup": 16, "window": 72},
+    "paper": {"learning_starts": 1_000, "buffer_size": 100_000, "warmup": 200, "window": 1_200},
 }
 
 
-class TimedWindow(BaseCallback):
-    """Times the agent steps from ``start`` to ``stop`` (counted over all envs), then stops training."""
-
-    def __init__(self, start: int, stop: int):
-        super().__init__()
-        self.start, self.stop = start, stop
-        self.begun: tuple[int, float] | None = None
-        self.ended: tuple[int, float] | None = None
-
-    def _now(self) -> float:
-        if self.model.device.type == "cuda":
-            th.cuda.synchronize()  # twice per run: the updates queued so far belong to their side of the window
-        return time.perf_counter()
-
-    def _on_step(self) -> bool:
-        if self.begun is None and self.num_timesteps >= self.start:
-            self.begun = (self.num_timesteps, self._now())
-        if self.num_timesteps >= self.stop:
-            self.ended = (self.num_timesteps, self._now())
-            return False
-        return True
-
-    @property
-    def rate(self) -> float:
-        assert self.begun is not None and self.ended is not None, "the window was never reached"
-        return (self.ended[0] - self.begun[0]) / (self.ended[1] - self.begun[1])
-
-
-def measure(env_id: str, n_envs: int, compiled: bool, profile: dict, device: str, seed: int) -> dict:
-    """Agent steps per second of one variant over the profile's window, and the seconds it took to get there."""
+def build(env_id: str, n_envs: int, compiled: bool, profile: dict, device: str, seed: int) -> sb3_mib.SAC:
+    """One variant, trained past ``learning_starts`` and the warm-up (which holds its compilation)."""
     vec_env_cls = SubprocVecEnv if n_envs > 1 else DummyVecEnv
     env = make_vec_env(env_id, n_envs=n_envs, seed=seed, vec_env_cls=vec_env_cls)
     model = sb3_mib.SAC(
@@ -95,20 +67,19 @@ def measure(env_id: str, n_envs: int, compiled: bool, profile: dict, device: str
         seed=seed,
     )
     model.set_logger(configure(folder=None, format_strings=[]))
-    start = profile["learning_starts"] + profile["warmup"]
-    window = TimedWindow(start, start + profile["window"])
-    began = time.perf_counter()
-    try:
-        model.learn(10 * (start + profile["window"]), callback=window)
-    finally:
-        env.close()
-    assert window.begun is not None
-    return {
-        "agent_steps_per_second": window.rate,
-        "timed_agent_steps": window.ended[0] - window.begun[0] if window.ended else 0,
-        "seconds_before_window": window.begun[1] - began,  # random steps, the first updates, the compilation
-        "replay_storage": getattr(model.replay_buffer, "storage", "host"),
-    }
+    model.learn(profile["learning_starts"] + profile["warmup"])
+    return model
+
+
+def time_window(model: sb3_mib.SAC, agent_steps: int) -> float:
+    """Agent steps per second (over all envs) of ``learn`` continued for ``agent_steps``."""
+    if model.device.type == "cuda":
+        th.cuda.synchronize()
+    start, before = time.perf_counter(), model.num_timesteps
+    model.learn(agent_steps, reset_num_timesteps=False)
+    if model.device.type == "cuda":
+        th.cuda.synchronize()
+    return (model.num_timesteps - before) / (time.perf_counter() - start)
 
 
 def main() -> None:
@@ -118,29 +89,39 @@ def main() -> None:
     parser.add_argument("--n-envs", type=int, nargs="+", default=[1, 8])
     parser.add_argument("--modes", nargs="+", choices=["eager", "compiled"], default=["eager", "compiled"])
     parser.add_argument("--device", default="auto")
+    parser.add_argument("--rounds", type=int, default=3, help="timed windows per variant, alternating; the median is kept")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--output", type=Path, default=None)
     args = parser.parse_args()
     device = "cuda" if args.device == "auto" and th.cuda.is_available() else ("cpu" if args.device == "auto" else args.device)
     profile = PROFILES[args.profile]
 
-    results: dict[str, dict] = {}
+    models, results = {}, {}
     for mode in args.modes:
         for n_envs in args.n_envs:
             variant = f"{mode}/n_envs={n_envs}"
-            results[variant] = measure(f"sb3_mib/{args.env}", n_envs, mode == "compiled", profile, device, args.seed)
-            print(
-                f"{variant:20s} {results[variant]['agent_steps_per_second']:8.2f} agent steps/s "
-                f"({results[variant]['timed_agent_steps']} timed; {results[variant]['seconds_before_window']:.0f} s before)",
-                flush=True,
-            )
+            started = time.perf_counter()
+            models[variant] = build(f"sb3_mib/{args.env}", n_envs, mode == "compiled", profile, device, args.seed)
+            results[variant] = {"seconds_before_timing": time.perf_counter() - started, "samples": []}
+            print(f"{variant:20s} ready after {results[variant]['seconds_before_timing']:.0f} s", flush=True)
+    # Rounds alternate the variants, so that a change in the machine's speed hits all of them alike.
+    for _ in range(args.rounds):
+        for variant, model in models.items():
+            results[variant]["samples"].append(time_window(model, profile["window"] // args.rounds))
+    for variant, model in models.items():
+        model.env.close()  # type: ignore[union-attr]
+        result = results[variant]
+        result["agent_steps_per_second"] = float(np.median(result["samples"]))
+        result["replay_storage"] = getattr(model.replay_buffer, "storage", "host")
+        print(f"{variant:20s} {result['agent_steps_per_second']:8.2f} agent steps/s (median of {args.rounds} windows)")
     baseline = results.get("eager/n_envs=1", next(iter(results.values())))["agent_steps_per_second"]
     projections: dict[str, dict[str, float]] = {}
     for variant, result in results.items():
         rate = result["agent_steps_per_second"]
         result["speedup_over_eager_n_envs_1"] = rate / baseline
         projections[variant] = {
-            task: env_steps / TASKS[TASK_IDS[task]].action_repeat / rate / 60 for task, env_steps in PAPER_ENV_STEPS.items()
+            task: env_steps / TASKS[TASK_IDS[f"sb3_mib/{task}"]].action_repeat / rate / 60
+            for task, env_steps in PAPER_ENV_STEPS.items()
         }
         minutes = ", ".join(f"{task.removesuffix('-v0')} {value:,.0f}" for task, value in projections[variant].items())
         print(f"{variant:20s} {rate / baseline:6.2f}x eager n_envs=1; minutes per paper run: {minutes}")

@@ -283,16 +283,23 @@ class FrameStore(DictReplayBuffer):
         for key, slots in frame_slots.items():
             rows = np.concatenate(slots)
             columns = np.repeat(np.arange(self.n_envs), [len(env_slots) for env_slots in slots])
-            index = (th.as_tensor(rows), th.as_tensor(columns))
-            mirror[f"frames/{key}"][index] = th.as_tensor(self.frames[key][rows, columns]).to(self.device)
+            index = (self._to_device(rows), self._to_device(columns))
+            mirror[f"frames/{key}"][index] = self._to_device(self.frames[key][rows, columns])
         for name, array in self._host_arrays().items():
             if not name.startswith("frames/"):
-                mirror[name][pos] = th.as_tensor(array[pos]).to(self.device)
+                mirror[name][pos] = self._to_device(array[pos])
 
     def _mirror_counts(self) -> None:
         mirror = self._mirror()
-        mirror["n_valid"].copy_(th.as_tensor(self.n_valid))
+        mirror["n_valid"].copy_(self._to_device(self.n_valid))
         mirror["newest"].fill_((self.pos - 1) % self.buffer_size)
+
+    def _to_device(self, array: np.ndarray) -> th.Tensor:
+        """A copy of ``array`` on ``device``; to CUDA through pinned memory without blocking: a blocking copy would
+        make each env step wait for the gradient steps queued on the GPU."""
+        if self.device.type == "cuda":
+            return th.from_numpy(np.ascontiguousarray(array)).pin_memory().to(self.device, non_blocking=True)
+        return th.as_tensor(array).to(self.device)
 
     def _reset_streams(self) -> None:
         # Frames written so far per key and env (absolute, never wrapped), which env must start a new stack,
@@ -560,8 +567,10 @@ class FrameStackReplayBuffer(FrameStore):
         n_valid = mirror["n_valid"]
         ends = th.cumsum(n_valid, dim=0)
         total = ends[-1]
-        # Uniform integers in [0, total) from a tensor bound (randint's bound would be a host number).
-        flat = th.minimum((th.rand(batch_size, device=self.device) * total).long(), total - 1)
+        # Uniform integers in [0, total) from a tensor bound (randint's bound would be a host number); float64, so
+        # that no slot is likelier than another by more than 1e-10 at any buffer size.
+        uniform = th.rand(batch_size, device=self.device, dtype=th.float64)
+        flat = th.minimum((uniform * total).long(), total - 1)
         env_indices = th.searchsorted(ends, flat, right=True)
         age = flat - (ends[env_indices] - n_valid[env_indices])
         batch_inds = (mirror["newest"] - age) % self.buffer_size
@@ -597,7 +606,7 @@ class FrameStackReplayBuffer(FrameStore):
     def to_torch(self, array: np.ndarray, copy: bool = True) -> th.Tensor:
         """A batch array on ``device``; to CUDA through pinned memory without blocking (the host storage's path)."""
         if self.device.type == "cuda":
-            return th.from_numpy(np.ascontiguousarray(array)).pin_memory().to(self.device, non_blocking=True)
+            return self._to_device(array)
         return super().to_torch(array, copy=copy)
 
     def _get_samples(  # type: ignore[override]
@@ -619,7 +628,7 @@ class FrameStackReplayBuffer(FrameStore):
         if not self.valid_mask(batch_inds, env_indices).all():
             raise IndexError("Some requested transitions are not stored (empty slot or frames overwritten)")
         if self.storage == "device":
-            slots, envs = (th.as_tensor(np.asarray(indices)).to(self.device) for indices in (batch_inds, env_indices))
+            slots, envs = (self._to_device(np.asarray(indices)) for indices in (batch_inds, env_indices))
             return self._gather_on_device(slots, envs, env)
 
         obs, next_obs = {}, {}

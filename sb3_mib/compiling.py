@@ -33,7 +33,7 @@ class CompiledAdam:
     now if the optimizer has not stepped yet, exactly as ``Adam`` would: ``state_dict`` and save/load are unchanged).
 
     :param optimizer: a ``torch.optim.Adam`` with one parameter group (every optimizer sb3-mib builds)
-    :param capturable: keep the step counts on the parameters' device, as CUDA graphs need (``Adam(capturable=True)``)
+    :param capturable: keep the step counts on the parameters' device, as CUDA graphs need
     """
 
     def __init__(self, optimizer: th.optim.Optimizer, capturable: bool):
@@ -44,20 +44,23 @@ class CompiledAdam:
             )
         self.optimizer = optimizer
         group = optimizer.param_groups[0]
-        group["capturable"] = capturable or group["capturable"]
+        # The group itself is left as it is (its flags travel in the saved state_dict: a model saved from CUDA must
+        # still step eagerly on a CPU); only the step counts move to the device, where Adam reads them either way.
+        on_device = capturable or group["capturable"] or group["fused"]
         for param in group["params"]:
             state = optimizer.state[param]
             if not state:
-                on_device = group["capturable"] or group["fused"]
                 state["step"] = th.tensor(0.0, dtype=th.float32, device=param.device if on_device else "cpu")
                 state["exp_avg"] = th.zeros_like(param, memory_format=th.preserve_format)
                 state["exp_avg_sq"] = th.zeros_like(param, memory_format=th.preserve_format)
                 if group["amsgrad"]:
                     state["max_exp_avg_sq"] = th.zeros_like(param, memory_format=th.preserve_format)
-            elif group["capturable"]:
+            elif on_device:
                 state["step"] = state["step"].to(param.device)
-            for tensor in state.values():
-                th._dynamo.mark_static_address(tensor)  # updated in place by every replay of a CUDA graph
+            # Updated in place by every replay of a CUDA graph: the parameters (SB3's log_ent_coef is no
+            # nn.Parameter, which Dynamo would mark itself) and the states must keep their addresses.
+            for tensor in (param, *state.values()):
+                th._dynamo.mark_static_address(tensor)
         self.params: list[th.Tensor] = list(group["params"])
         states = [optimizer.state[param] for param in self.params]
         self.states: list[dict[str, th.Tensor]] = [dict(state) for state in states]

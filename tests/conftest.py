@@ -121,3 +121,11 @@ def one_torch_thread():
     th.set_num_threads(1)
     yield
     th.set_num_threads(threads)
+
+
+@pytest.fixture(scope="module")
+def same_random_draws():
+    """Compiled code draws its random numbers as eager code does (same generator, same order): inductor would
+    otherwise generate its own, and eager and compiled training could not be compared number for number."""
+    with th._inductor.config.patch(fallback_random=True):
+        yield

@@ -25,11 +25,7 @@ AOT_EAGER = {"backend": "aot_eager", "fullgraph": True}
 RTOL, ATOL = 1e-4, 1e-5
 
 
-@pytest.fixture(scope="module", autouse=True)
-def same_random_draws():
-    """Inductor's code draws random numbers as eager does (same generator, same order)."""
-    with th._inductor.config.patch(fallback_random=True):
-        yield
+pytestmark = pytest.mark.usefixtures("same_random_draws")
 
 
 def schedule(progress_remaining: float) -> float:
@@ -104,7 +100,7 @@ def assert_same_training(name: str, compile: bool | dict, **overrides) -> None:
 
 @pytest.mark.parametrize("storage", ["host", "device"])  # "device": the draw and gather inside the graph (the GPU's)
 def test_inductor_step_matches_eager_for_mib(storage):
-    assert_same_training("mib", True, replay_buffer_kwargs={"storage": storage})
+    assert_same_training("mib", {"fullgraph": True}, replay_buffer_kwargs={"storage": storage})
 
 
 @pytest.mark.parametrize(
@@ -124,9 +120,9 @@ def test_a_loaded_model_compiles_its_step_again_and_trains_as_eager(tmp_path):
     train(model)
     model.save(tmp_path / "compiled.zip")
     algorithm, _ = contender_kwargs("mib")
-    eager = algorithm.load(tmp_path / "compiled.zip", env=TinyMultimodalEnv(), compile=False)
+    eager = algorithm.load(tmp_path / "compiled.zip", env=TinyMultimodalEnv())
+    assert eager.compile is False  # compiling is the loading process's choice
     compiled = algorithm.load(tmp_path / "compiled.zip", env=TinyMultimodalEnv(), compile=AOT_EAGER)
-    assert compiled._compiled_update is None  # nothing compiled is saved: the first train() builds it
     for loaded in (eager, compiled):
         loaded.set_logger(configure(None, []))
         loaded.replay_buffer = model.replay_buffer

@@ -13,7 +13,10 @@ from test_compile import assert_same_training
 
 from sb3_mib.buffers import FrameStackReplayBuffer
 
-pytestmark = pytest.mark.skipif(not th.cuda.is_available(), reason="needs a CUDA device")
+pytestmark = [
+    pytest.mark.skipif(not th.cuda.is_available(), reason="needs a CUDA device"),
+    pytest.mark.usefixtures("same_random_draws"),
+]
 
 
 @pytest.fixture(autouse=True)
@@ -25,9 +28,13 @@ def full_precision_matmuls():
     th.backends.cuda.matmul.allow_tf32, th.backends.cudnn.allow_tf32 = matmul, cudnn
 
 
-@pytest.mark.parametrize("name", ["mib", "drq_sac"])
-def test_cuda_graph_step_matches_eager(name):
-    assert_same_training(name, True, device="cuda")  # compile=True on CUDA: inductor, "reduce-overhead"
+@pytest.mark.parametrize("storage", ["device", "host"])
+def test_cuda_graph_step_matches_eager(storage):
+    counters = th._dynamo.utils.counters
+    counters.clear()
+    # compile=True on CUDA: inductor, "reduce-overhead"; one graph per variant of the step.
+    assert_same_training("mib", {"fullgraph": True}, device="cuda", replay_buffer_kwargs={"storage": storage})
+    assert not counters["inductor"]["cudagraph_skips"], "every graph must replay as a CUDA graph"
 
 
 @pytest.mark.parametrize("n_envs", [1, 2])

@@ -50,9 +50,10 @@ class SAC(SB3SAC):
     :param actor_update_interval: update the actor and the temperature every this many gradient steps (2)
     :param image_pad: random-shift padding in pixels for image keys (4; 0 turns augmentation off)
     :param compile: run each gradient step as one ``torch.compile`` graph (CUDA graphs on CUDA, inductor on CPU; see
-        :mod:`sb3_mib.compiling`). The same numbers as eager; the first ``train()`` pays the compilation (two graphs:
-        the steps with and without the actor's update). It is not saved with the model's weights: pass
-        ``compile=True`` to ``load`` to compile a loaded model.
+        :mod:`sb3_mib.compiling`); a dict passes ``torch.compile``'s options. The same computation as eager (the same
+        numbers with ``torch._inductor.config.fallback_random``, which makes compiled code draw eager's random
+        numbers); the first ``train()`` pays the compilation (two graphs: the steps with and without the actor's
+        update). It is not saved with the model: pass ``compile=True`` to ``load`` to compile a loaded model.
     :param target_update_interval: update the target networks every this many gradient steps. Default: 2 (the
         paper's) with sb3-mib's policies (``"MIBPolicy"`` and the baselines'), whose ``train()`` counts gradient
         steps across calls; 1 (SB3's) with other policies, since SB3's ``train()`` counts within each call, where
@@ -341,6 +342,8 @@ class SAC(SB3SAC):
         buffer = self.replay_buffer
         draws_in_step = isinstance(buffer, FrameStackReplayBuffer) and buffer.storage == "device"
         data = None if draws_in_step else buffer.sample(batch_size, env=self._vec_normalize_env)  # type: ignore[union-attr]
+        if draws_in_step:
+            buffer._mirror()  # built here if missing (after a reset or a load), never inside the graph
         assert data is None or isinstance(data, DictReplayBufferSamples)
         if self._compiled_update is None:
             return self._sampled_update(data, batch_size, update_actor, update_targets)
@@ -519,7 +522,8 @@ class SAC(SB3SAC):
         # The parameter lists are views of the policy, rebuilt by _setup_model.
         derived = ["_q_params", "_q_target_params", "_encoder_params", "_encoder_target_params", "_critic_params"]
         metrics = ["_metric_sums", "_metric_counts", "_in_train"]
-        compiled = ["_compiled_update", "_compiled_adams", "_learning_rate", "_scaled_keys"]
+        # compile is a choice of this process (SAC.load(path, compile=True)), not a property of the weights.
+        compiled = ["compile", "_compiled_update", "_compiled_adams", "_learning_rate", "_scaled_keys"]
         return [*super()._excluded_save_params(), *derived, "_actor_params", "_mib_params", *metrics, *compiled]
 
     def _get_torch_save_params(self) -> tuple[list[str], list[str]]:
