@@ -340,11 +340,11 @@ class SAC(SB3SAC):
         graph (``FrameStackReplayBuffer.draw``); any other buffer samples on the host first.
         """
         buffer = self.replay_buffer
-        draws_in_step = isinstance(buffer, FrameStackReplayBuffer) and buffer.storage == "device"
-        data = None if draws_in_step else buffer.sample(batch_size, env=self._vec_normalize_env)  # type: ignore[union-attr]
-        if draws_in_step:
+        data: DictReplayBufferSamples | None = None
+        if isinstance(buffer, FrameStackReplayBuffer) and buffer.storage == "device":
             buffer._mirror()  # built here if missing (after a reset or a load), never inside the graph
-        assert data is None or isinstance(data, DictReplayBufferSamples)
+        else:
+            data = buffer.sample(batch_size, env=self._vec_normalize_env)  # type: ignore[union-attr, assignment]
         if self._compiled_update is None:
             return self._sampled_update(data, batch_size, update_actor, update_targets)
         values, names = self._compiled_update(data, batch_size, update_actor, update_targets)
