@@ -132,7 +132,12 @@ def main() -> None:
     report = {
         "benchmark": "training_throughput",
         "profile": args.profile,
-        "settings": {"env": args.env, "batch_size": 128, "image": "9x84x84", **profile},
+        "settings": {
+            "env": args.env,
+            "batch_size": model.batch_size,
+            "image": "x".join(map(str, model.observation_space["image"].shape)),  # type: ignore[index]
+            **profile,
+        },
         "device": th.cuda.get_device_name(0)
         if device.startswith("cuda")
         else f"cpu ({platform.processor() or platform.machine()}, {th.get_num_threads()} threads)",

@@ -191,7 +191,7 @@ class FrameStore(DictReplayBuffer):
     Every ``add`` checks that ``next_obs``'s older frames are ``obs``'s newer frames and raises if not: an env that
     stacks differently (another ``k``, newest first, no stacking) is an error, never a silent mix.
 
-    Its arguments are :class:`FrameStackReplayBuffer`'s but ``optimize_memory_usage``.
+    Its arguments are :class:`FrameStackReplayBuffer`'s.
     """
 
     observation_space: spaces.Dict
@@ -203,6 +203,7 @@ class FrameStore(DictReplayBuffer):
         action_space: spaces.Space,
         device: th.device | str = "auto",
         n_envs: int = 1,
+        optimize_memory_usage: bool = False,
         handle_timeout_termination: bool = True,
         frame_stack: int | Mapping[str, int] = 3,
         min_episode_length: int = 250,
@@ -212,6 +213,11 @@ class FrameStore(DictReplayBuffer):
             raise ValueError(f"storage must be one of {STORAGES}, got {storage!r}")
         if not isinstance(observation_space, spaces.Dict):
             raise TypeError(f"{type(self).__name__} needs a Dict observation space, got {observation_space}")
+        if optimize_memory_usage:
+            raise ValueError(
+                f"{type(self).__name__} always stores each frame once: leave optimize_memory_usage=False "
+                "(SB3's flag would also mark the last stored transition as terminal on learn(), SB3 issue #46)."
+            )
         # Skip DictReplayBuffer.__init__, which would allocate full image arrays (as SB3's DictReplayBuffer skips
         # ReplayBuffer.__init__)
         super(ReplayBuffer, self).__init__(buffer_size, observation_space, action_space, device, n_envs=n_envs)
@@ -277,8 +283,8 @@ class FrameStore(DictReplayBuffer):
         return self._device_arrays
 
     def _mirror_writes(self, pos: int, frame_slots: dict[str, list[np.ndarray]]) -> None:
-        """Copy what one ``add`` wrote (the frames at ``frame_slots``, per env, and the rows at ``pos``) to the device:
-        one copy per array, all envs at once."""
+        """Copy what one ``add`` wrote (the frames at ``frame_slots``, per env, the rows at ``pos`` and the counts of
+        valid transitions) to the device: one copy per array, all envs at once."""
         mirror = self._mirror()
         for key, slots in frame_slots.items():
             rows = np.concatenate(slots)
@@ -288,9 +294,6 @@ class FrameStore(DictReplayBuffer):
         for name, array in self._host_arrays().items():
             if not name.startswith("frames/"):
                 mirror[name][pos] = self._to_device(array[pos])
-
-    def _mirror_counts(self) -> None:
-        mirror = self._mirror()
         mirror["n_valid"].copy_(self._to_device(self.n_valid))
         mirror["newest"].fill_((self.pos - 1) % self.buffer_size)
 
@@ -393,16 +396,13 @@ class FrameStore(DictReplayBuffer):
             self.timeouts[pos] = np.array([info.get("TimeLimit.truncated", False) for info in infos])
         # Both termination and truncation end the episode: the VecEnv resets, the next obs is a first stack
         self.episode_start[:] = np.asarray(done, dtype=bool).reshape(self.n_envs)
-        if self.storage == "device":
-            self._mirror_writes(pos, frame_slots)
-
         self.pos += 1
         if self.pos == self.buffer_size:
             self.full = True
             self.pos = 0
         self._update_valid(pos)
         if self.storage == "device":
-            self._mirror_counts()
+            self._mirror_writes(pos, frame_slots)
 
     def _last_stack(self, key: str, env_idx: int) -> np.ndarray:
         # The newest k frames of an env: the previous transition's next_obs stack
@@ -503,36 +503,6 @@ class FrameStackReplayBuffer(FrameStore):
         spare, else ``"host"``. The numpy arrays stay the reference in every case (``add``'s checks, pickling).
     """
 
-    def __init__(
-        self,
-        buffer_size: int,
-        observation_space: spaces.Dict,
-        action_space: spaces.Space,
-        device: th.device | str = "auto",
-        n_envs: int = 1,
-        optimize_memory_usage: bool = False,
-        handle_timeout_termination: bool = True,
-        frame_stack: int | Mapping[str, int] = 3,
-        min_episode_length: int = 250,
-        storage: str = "auto",
-    ):
-        if optimize_memory_usage:
-            raise ValueError(
-                f"{type(self).__name__} always stores each frame once: leave optimize_memory_usage=False "
-                "(SB3's flag would also mark the last stored transition as terminal on learn(), SB3 issue #46)."
-            )
-        super().__init__(
-            buffer_size,
-            observation_space,
-            action_space,
-            device,
-            n_envs=n_envs,
-            handle_timeout_termination=handle_timeout_termination,
-            frame_stack=frame_stack,
-            min_episode_length=min_episode_length,
-            storage=storage,
-        )
-
     def sample(self, batch_size: int, env: VecNormalize | None = None) -> DictReplayBufferSamples:  # type: ignore[override]
         """
         Sample transitions uniformly among the valid ones (all of them, unless frames were overwritten).
@@ -545,9 +515,7 @@ class FrameStackReplayBuffer(FrameStore):
         if total == 0:
             raise ValueError("Cannot sample from an empty replay buffer")
         if self.storage == "device":
-            if env is not None:
-                raise ValueError("storage='device' gathers on the device and cannot apply VecNormalize: use storage='host'")
-            return self.draw(batch_size)
+            return self._gather_on_device(*self._draw_on_device(batch_size), env)
         flat = np.random.randint(0, total, size=batch_size)
         ends = np.cumsum(self.n_valid)
         env_indices = np.searchsorted(ends, flat, side="right")
@@ -563,6 +531,10 @@ class FrameStackReplayBuffer(FrameStore):
         :param batch_size: Number of element to sample
         :return: a batch on ``device``, uniform over the valid transitions as the host path's
         """
+        return self._gather_on_device(*self._draw_on_device(batch_size))
+
+    def _draw_on_device(self, batch_size: int) -> tuple[th.Tensor, th.Tensor]:
+        # The host path's draw (slot and env indices), from device tensors alone.
         mirror = self._mirror()
         n_valid = mirror["n_valid"]
         ends = th.cumsum(n_valid, dim=0)
@@ -573,8 +545,7 @@ class FrameStackReplayBuffer(FrameStore):
         flat = th.minimum((uniform * total).long(), total - 1)
         env_indices = th.searchsorted(ends, flat, right=True)
         age = flat - (ends[env_indices] - n_valid[env_indices])
-        batch_inds = (mirror["newest"] - age) % self.buffer_size
-        return self._gather_on_device(batch_inds, env_indices)
+        return (mirror["newest"] - age) % self.buffer_size, env_indices
 
     def _gather_on_device(
         self, batch_inds: th.Tensor, env_indices: th.Tensor, env: VecNormalize | None = None

@@ -343,16 +343,6 @@ def find_runs(log_folder: Path, algo: str, env_id: str, load_best: bool = False)
     return runs
 
 
-def load_model(run: ModelRun, algos: dict[str, type[BaseAlgorithm]], device: str = "auto") -> BaseAlgorithm:
-    """Load a model for evaluation only (an off-policy model gets a 1-transition replay buffer).
-
-    :param run: the model.
-    :param algos: algorithm name -> class.
-    :param device: torch device.
-    """
-    return load_for_evaluation(algos[run.algo], run.path, device)
-
-
 def load_for_evaluation(algo_class: type[BaseAlgorithm], path: str | Path, device: str = "auto") -> BaseAlgorithm:
     """Load a saved model to act with, as ``rl_zoo3.enjoy`` does: no memory for a replay buffer that is never
     filled (an off-policy model gets a 1-transition one), and schedules pickled by another Python need not load.
@@ -444,7 +434,7 @@ def run_evaluation(
     rows: list[dict[str, Any]] = []
     with tqdm(total=len(runs) * len(conditions) * n_episodes, disable=not progress, unit="episode") as bar:
         for run in runs:
-            model = load_model(run, algos, device)
+            model = load_for_evaluation(algos[run.algo], run.path, device)
             for condition in conditions:
                 bar.set_description(f"{run.label} {run.name} {condition.name}")
                 kwargs = {**run.env_kwargs, **(env_kwargs or {}), **condition.env_kwargs}

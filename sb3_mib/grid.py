@@ -188,9 +188,9 @@ def zero_shot_returns(model: Any, spec: RunSpec, zero_shot: ZeroShot) -> dict[st
 
 def load_final_model(spec: RunSpec, path: Path) -> Any:
     """Load a run's saved final model for evaluation (no env, a 1-transition replay buffer)."""
-    from sb3_mib.baselines.registry import contender_kwargs
+    from sb3_mib.baselines.registry import CONTENDERS
 
-    return load_for_evaluation(contender_kwargs(spec.method)[0], path, spec.device)
+    return load_for_evaluation(CONTENDERS[spec.method].algorithm, path, spec.device)
 
 
 class EvalFromStart(EvalCallback):

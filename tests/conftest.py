@@ -71,6 +71,14 @@ class TinyMultimodalEnv(gym.Env):
         return self._obs(), reward, False, self.t >= self.episode_length, {}
 
 
+class NoisyImageEnv(TinyMultimodalEnv):
+    """Noise frames: every pixel reaches the encoders (each of their layers gets a gradient from the first update)
+    and every random shift changes the encoders' output."""
+
+    def _frame(self) -> np.ndarray:
+        return self.np_random.integers(0, 256, (3, self.size, self.size), dtype=np.uint8)
+
+
 @pytest.fixture
 def tiny_env() -> TinyMultimodalEnv:
     return TinyMultimodalEnv()

@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 import stable_baselines3
 import torch as th
-from conftest import TINY_POLICY_KWARGS, TinyMultimodalEnv, tiny_policy_kwargs
+from conftest import TINY_POLICY_KWARGS, NoisyImageEnv, tiny_policy_kwargs
 from test_zoo import ENV_ID, HOOKED, TINY_POLICY, run_python, zoo_train_args
 
 from sb3_mib import SAC, MIBPolicy
@@ -22,13 +22,6 @@ from sb3_mib.encoders import ConvEncoder
 
 BATCH = 32
 METHODS = ["mib", "mib_non_loss", "vanilla_sac", "drq_sac", "db_sac", "mummi_sac"]
-
-
-class NoisyImageEnv(TinyMultimodalEnv):
-    """Noise frames: every pixel reaches the encoders, so each of their layers gets a gradient from the first update."""
-
-    def _frame(self) -> np.ndarray:
-        return self.np_random.integers(0, 256, (3, self.size, self.size), dtype=np.uint8)
 
 
 def make_tiny(name: str, actor_encoder: str | None = None, learning_starts: int = 100, **kwargs):

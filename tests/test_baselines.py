@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import torch as th
 import yaml
-from conftest import TinyMultimodalEnv, tiny_policy_kwargs
+from conftest import NoisyImageEnv, TinyMultimodalEnv, tiny_policy_kwargs
 
 from sb3_mib import SAC
 from sb3_mib.baselines import (
@@ -32,13 +32,6 @@ BATCH = 32
 BASELINES = ["vanilla_sac", "drq_sac", "db_sac", "mummi_sac"]
 CONCAT_BASELINES = ["vanilla_sac", "drq_sac", "db_sac"]
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
-
-
-class NoisyImageEnv(TinyMultimodalEnv):
-    """TinyMultimodalEnv with noise frames: every pixel matters, so each random shift changes the encoder's output."""
-
-    def _frame(self) -> np.ndarray:
-        return self.np_random.integers(0, 256, (3, self.size, self.size), dtype=np.uint8)
 
 
 def make_tiny(name: str, learning_starts: int = 100, env: TinyMultimodalEnv | None = None, **kwargs) -> ConcatSAC | SAC:

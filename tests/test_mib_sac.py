@@ -285,3 +285,16 @@ def test_learn_reads_the_device_metrics_only_when_the_logger_is_used(monkeypatch
     assert reads[-1] == {"critic_loss": 60, "kl": 60, "info_nce": 60, "mib_loss": 60, "info_nce_accuracy": 60,
                          "actor_loss": 30, "ent_coef": 30, "ent_coef_loss": 30}  # fmt: skip
     assert np.isfinite(values["train/kl"]) and values["train/learning_rate"] == model.learning_rate
+
+
+def test_the_actors_log_prob_is_sb3s_without_state_on_the_distribution(tiny_env):
+    # The compiled step needs a stateless log-prob; it must stay SB3's squashed Gaussian, draw for draw.
+    model = SAC("MIBPolicy", tiny_env, policy_kwargs=copy.deepcopy(TINY_POLICY_KWARGS), buffer_size=100, seed=0)
+    actor = model.policy.actor
+    features = th.randn(64, actor.features_dim)
+    th.manual_seed(3)
+    actions, log_prob = actor.action_log_prob_from_features(features)
+    mean, log_std, _ = actor.dist_params_from_features(features)
+    th.manual_seed(3)
+    expected_actions, expected_log_prob = actor.action_dist.log_prob_from_params(mean, log_std)
+    assert th.equal(actions, expected_actions) and th.equal(log_prob, expected_log_prob)

@@ -178,19 +178,36 @@ class ConcatSAC(SAC):
         dones: th.Tensor,
         discounts: th.Tensor | float,
         ent_coef: th.Tensor,
+        next_features: tuple[th.Tensor, th.Tensor] | None = None,
     ) -> th.Tensor:
-        """The soft TD target averaged over the K augmented copies in ``next_inputs`` (DrQ's Eq. for y); ``[B, 1]``."""
+        """The soft TD target averaged over the K augmented copies in ``next_inputs`` (DrQ's Eq. for y); ``[B, 1]``.
+
+        :param next_features: the actor's and the target encoder's features of ``next_inputs``, when already computed
+        """
         policy = self.policy
         with th.no_grad():
-            next_actions, next_log_prob = policy.actor.action_log_prob_from_features(policy.actor_extractor(next_inputs))
-            next_q = (
-                policy.q_values(policy.target_encoder(next_inputs), next_actions, target=True).min(dim=1, keepdim=True).values
-            )
+            if next_features is None:
+                next_features = (policy.actor_extractor(next_inputs), policy.target_encoder(next_inputs))
+            actor_features, target_features = next_features
+            next_actions, next_log_prob = policy.actor.action_log_prob_from_features(actor_features)
+            next_q = policy.q_values(target_features, next_actions, target=True).min(dim=1, keepdim=True).values
             next_v = (next_q - ent_coef * next_log_prob.reshape(-1, 1)).view(self.target_augmentations, -1, 1).mean(dim=0)
             return rewards + (1 - dones) * discounts * next_v
 
+    def _next_actor_features(self, next_inputs: dict[str, th.Tensor]) -> tuple[th.Tensor, Any]:
+        """The actor's features of the next observations for the TD target (no gradient), and what the auxiliary loss
+        may reuse of that forward pass (``next_online`` of :meth:`_auxiliary_loss`; None here)."""
+        with th.no_grad():
+            return self.policy.actor_extractor(next_inputs), None
+
     def _auxiliary_loss(
-        self, features: th.Tensor, actions: th.Tensor, next_inputs: dict[str, th.Tensor], metrics: dict[str, th.Tensor]
+        self,
+        features: th.Tensor,
+        actions: th.Tensor,
+        next_inputs: dict[str, th.Tensor],
+        metrics: dict[str, th.Tensor],
+        next_target_features: th.Tensor | None = None,
+        next_online: Any = None,
     ) -> th.Tensor | None:
         """A representation loss that ``auxiliary_optimizer`` minimises over ``_auxiliary_params``; None: none.
 
@@ -198,6 +215,8 @@ class ConcatSAC(SAC):
         :param actions: the minibatch's actions
         :param next_inputs: the K augmented, preprocessed copies of the next observations, stacked
         :param metrics: where to put the step's loss terms to log (name -> 0-d tensor)
+        :param next_target_features: the target encoder's features of ``next_inputs``, when the step computed them
+        :param next_online: what :meth:`_next_actor_features` kept of its forward pass, when the step ran it
         """
         return None
 
@@ -210,7 +229,12 @@ class ConcatSAC(SAC):
         ent_coef = th.exp(self.log_ent_coef.detach()) if self.log_ent_coef is not None else self.ent_coef_tensor
 
         next_inputs = self._augmented(data.next_observations, self.target_augmentations)  # type: ignore[arg-type]
-        target_q = self._target_q(next_inputs, data.rewards, data.dones, discounts, ent_coef)
+        # The next observations go through each encoder once, for the TD target and the auxiliary loss alike.
+        with th.no_grad():
+            next_target_features = policy.target_encoder(next_inputs)
+        next_actor_features, next_online = self._next_actor_features(next_inputs)
+        next_features = (next_actor_features, next_target_features)
+        target_q = self._target_q(next_inputs, data.rewards, data.dones, discounts, ent_coef, next_features)
         # M augmented copies of the observation in one batch; the first copy also feeds the actor.
         inputs = self._augmented(data.observations, n_q)  # type: ignore[arg-type]
         features = policy.encoder(inputs)
@@ -221,7 +245,7 @@ class ConcatSAC(SAC):
         batch = data.actions.shape[0]
         first = features[:batch]
 
-        auxiliary = self._auxiliary_loss(first, data.actions, next_inputs, metrics)
+        auxiliary = self._auxiliary_loss(first, data.actions, next_inputs, metrics, next_target_features, next_online)
         self._update_critic(critic_loss, auxiliary, self._auxiliary_params)
         first_inputs = {key: value[:batch] for key, value in inputs.items()}
         self._update_actor_and_targets(update_actor, update_targets, first, first_inputs, ent_coef, metrics)

@@ -154,13 +154,21 @@ class DBSAC(ConcatSAC):
         self._encoder_target_params += list(self.policy.projection_head_target.parameters())
 
     def _auxiliary_loss(
-        self, features: th.Tensor, actions: th.Tensor, next_inputs: dict[str, th.Tensor], metrics: dict[str, th.Tensor]
+        self,
+        features: th.Tensor,
+        actions: th.Tensor,
+        next_inputs: dict[str, th.Tensor],
+        metrics: dict[str, th.Tensor],
+        next_target_features: th.Tensor | None = None,
+        next_online: Any = None,
     ) -> th.Tensor:
         """The DB loss of the module docstring on one minibatch (the first augmented copy of the next observations)."""
         policy = self.policy
         batch = actions.shape[0]
         with th.no_grad():
-            next_codes = policy.target_encoder({key: value[:batch] for key, value in next_inputs.items()})
+            if next_target_features is None:
+                next_target_features = policy.target_encoder({key: value[:batch] for key, value in next_inputs.items()})
+            next_codes = next_target_features[:batch]
             keys = policy.projection_head_target(next_codes)
         mean, pre_std = policy.transition(th.cat([features, actions], dim=1)).chunk(2, dim=1)
         std = F.softplus(pre_std).clamp(min=1e-3)

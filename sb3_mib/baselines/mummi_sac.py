@@ -220,15 +220,33 @@ class MuMMISAC(ConcatSAC):
         self._auxiliary_params = list(self.policy.mummi_parameters())
         self.auxiliary_optimizer = th.optim.Adam(self._auxiliary_params, lr=self.mummi_learning_rate)
 
+    def _next_actor_features(self, next_inputs: dict[str, th.Tensor]) -> tuple[th.Tensor, Any]:
+        """With the shared encoder, the experts' pass on the next observations serves both the TD target (their fused
+        code, detached) and the InfoNCE (their means, with gradient): one pass instead of two."""
+        if self.policy.actor_encoder != "shared":
+            return super()._next_actor_features(next_inputs)
+        means, stds = self.policy.encoder.expert_distributions(next_inputs)
+        return self.policy.encoder.fuse(means, stds).detach(), means
+
     def _auxiliary_loss(
-        self, features: th.Tensor, actions: th.Tensor, next_inputs: dict[str, th.Tensor], metrics: dict[str, th.Tensor]
+        self,
+        features: th.Tensor,
+        actions: th.Tensor,
+        next_inputs: dict[str, th.Tensor],
+        metrics: dict[str, th.Tensor],
+        next_target_features: th.Tensor | None = None,
+        next_online: Any = None,
     ) -> th.Tensor:
-        """``contrastive_coef * sum_m InfoNCE(g(P(j_t, a_t)), mu_m(o_{t+1}))``, mse kernel, first augmented copy."""
+        """``contrastive_coef * sum_m InfoNCE(g(P(j_t, a_t)), mu_m(o_{t+1}))``, mse kernel, first augmented copy.
+
+        :param next_online: the experts' means on the next observations, with gradient (:meth:`_next_actor_features`)
+        """
         policy = self.policy
         batch = actions.shape[0]
-        next_first = {key: value[:batch] for key, value in next_inputs.items()}
         # The online experts, with gradient: the mse kernel pulls each one towards the shared prediction (MuMMI's point).
-        next_means, _ = policy.encoder.expert_distributions(next_first)
+        if next_online is None:
+            next_online, _ = policy.encoder.expert_distributions({key: value[:batch] for key, value in next_inputs.items()})
+        next_means = next_online[:, :batch]
         queries = policy.contrastive_queries(features, actions)
         scores = [mse_scores(queries, means) for means in next_means]
         info_nce = th.stack([losses.info_nce_from_scores(score) for score in scores])

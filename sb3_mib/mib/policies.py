@@ -32,18 +32,19 @@ from __future__ import annotations
 
 import contextvars
 import copy
-import math
 import warnings
 from collections.abc import Iterator
 from typing import Any, TypeVar
 
 import torch as th
 from gymnasium import spaces
+from stable_baselines3.common.distributions import sum_independent_dims
 from stable_baselines3.common.preprocessing import get_action_dim
 from stable_baselines3.common.torch_layers import BaseFeaturesExtractor
 from stable_baselines3.common.type_aliases import PyTorchObs, Schedule
 from stable_baselines3.sac.policies import Actor, SACPolicy
 from torch import nn
+from torch.distributions import Normal
 
 from sb3_mib.encoders import MIBExtractor, sac_ae_weight_init, tied_conv_copy
 
@@ -87,17 +88,13 @@ class MIBActor(Actor):
         computed without storing the distribution on ``action_dist``: a compiled step cannot leave tensors that
         carry autograd history on a Python object.
         """
-        mean_actions, log_std, kwargs = self.dist_params_from_features(features)
-        if self.use_sde:
-            return self.action_dist.log_prob_from_params(mean_actions, log_std, **kwargs)
-        std = th.ones_like(mean_actions) * log_std.exp()
-        gaussian_actions = mean_actions + std * th.randn_like(mean_actions)
+        mean_actions, log_std, _ = self.dist_params_from_features(features)
+        gaussian = Normal(mean_actions, log_std.exp(), validate_args=False)
+        gaussian_actions = gaussian.rsample()
         actions = th.tanh(gaussian_actions)
-        log_normalizer = math.log(math.sqrt(2 * math.pi))
-        gaussian_log_prob = -((gaussian_actions - mean_actions) ** 2) / (2 * std**2) - std.log() - log_normalizer
-        # The tanh change of variables, with SB3's epsilon.
-        log_prob = gaussian_log_prob.sum(dim=1) - th.log(1 - actions**2 + 1e-6).sum(dim=1)
-        return actions, log_prob
+        # tanh's change of variables on the actions, as SB3 writes it (one tanh node: the same gradients too).
+        correction = th.log(1 - actions**2 + self.action_dist.epsilon)
+        return actions, sum_independent_dims(gaussian.log_prob(gaussian_actions)) - correction.sum(dim=1)
 
 
 class SharedEncoderPolicy(SACPolicy):

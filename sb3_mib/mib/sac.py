@@ -342,6 +342,8 @@ class SAC(SB3SAC):
         buffer = self.replay_buffer
         data: DictReplayBufferSamples | None = None
         if isinstance(buffer, FrameStackReplayBuffer) and buffer.storage == "device":
+            if self._vec_normalize_env is not None:
+                raise ValueError("A replay buffer on the device cannot apply VecNormalize: use storage='host'.")
             buffer._mirror()  # built here if missing (after a reset or a load), never inside the graph
         else:
             data = buffer.sample(batch_size, env=self._vec_normalize_env)  # type: ignore[union-attr, assignment]
@@ -356,8 +358,6 @@ class SAC(SB3SAC):
         self, data: DictReplayBufferSamples | None, batch_size: int, update_actor: bool, update_targets: bool
     ) -> dict[str, th.Tensor]:
         if data is None:
-            if self._vec_normalize_env is not None:
-                raise ValueError("A replay buffer on the device cannot apply VecNormalize: use storage='host'.")
             assert isinstance(self.replay_buffer, FrameStackReplayBuffer)
             data = self.replay_buffer.draw(batch_size)
         return self._update(data, update_actor, update_targets)
