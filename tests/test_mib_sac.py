@@ -291,10 +291,13 @@ def test_the_actors_log_prob_is_sb3s_without_state_on_the_distribution(tiny_env)
     # The compiled step needs a stateless log-prob; it must stay SB3's squashed Gaussian, draw for draw.
     model = SAC("MIBPolicy", tiny_env, policy_kwargs=copy.deepcopy(TINY_POLICY_KWARGS), buffer_size=100, seed=0)
     actor = model.policy.actor
-    features = th.randn(64, actor.features_dim)
+    features = th.randn(64, actor.features_dim, requires_grad=True)
     th.manual_seed(3)
     actions, log_prob = actor.action_log_prob_from_features(features)
+    (gradient,) = th.autograd.grad(actions.sum() + log_prob.sum(), features)
     mean, log_std, _ = actor.dist_params_from_features(features)
     th.manual_seed(3)
     expected_actions, expected_log_prob = actor.action_dist.log_prob_from_params(mean, log_std)
+    (expected_gradient,) = th.autograd.grad(expected_actions.sum() + expected_log_prob.sum(), features)
     assert th.equal(actions, expected_actions) and th.equal(log_prob, expected_log_prob)
+    assert th.equal(gradient, expected_gradient)  # the same autograd graph, to the last bit
