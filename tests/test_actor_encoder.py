@@ -68,10 +68,9 @@ def only(model, active: str) -> None:
     for name, optimizer in optimizers.items():
         for group in optimizer.param_groups:
             group["lr"] = 1e-3 if name == active else 0.0
-    for optimizer in (getattr(model, "mib_optimizer", None), getattr(model, "auxiliary_optimizer", None)):
-        if optimizer is not None:
-            for group in optimizer.param_groups:
-                group["lr"] = 1e-3 if active == "critic" else 0.0
+    if model.representation_optimizer is not None:
+        for group in model.representation_optimizer.param_groups:
+            group["lr"] = 1e-3 if active == "critic" else 0.0
     model._update_learning_rate = lambda optimizers: None  # keep the learning rates set above
 
 

@@ -23,10 +23,10 @@ from sb3_mib.baselines import (
     VanillaSAC,
     make,
 )
-from sb3_mib.baselines import common as baselines_common
 from sb3_mib.baselines.mummi_sac import mse_scores
 from sb3_mib.baselines.registry import contender_kwargs
 from sb3_mib.buffers import FrameStackReplayBuffer
+from sb3_mib.engine import sac as engine_sac
 
 BATCH = 32
 BASELINES = ["vanilla_sac", "drq_sac", "db_sac", "mummi_sac"]
@@ -93,8 +93,11 @@ def test_baseline_trains_saves_and_loads(name, tmp_path):
         assert getattr(loaded, attribute) == getattr(model, attribute)
     for a, b in zip(model.policy.state_dict().values(), loaded.policy.state_dict().values(), strict=True):
         assert th.equal(a, b)
-    if model.auxiliary_optimizer is not None:  # DB's and MuMMI's optimizer state travels with the model
-        saved, restored = model.auxiliary_optimizer.state_dict()["state"], loaded.auxiliary_optimizer.state_dict()["state"]
+    if model.representation_optimizer is not None:  # DB's and MuMMI's optimizer state travels with the model
+        saved, restored = (
+            model.representation_optimizer.state_dict()["state"],
+            loaded.representation_optimizer.state_dict()["state"],
+        )
         assert saved.keys() == restored.keys() and saved
         assert all(th.equal(saved[i]["exp_avg"], restored[i]["exp_avg"]) for i in saved)
     obs = model.replay_buffer.sample(8).observations
@@ -109,16 +112,16 @@ def test_baseline_trains_saves_and_loads(name, tmp_path):
         *[(name, "actor", {"actor"}) for name in BASELINES],
         *[(name, "critic", {"image_encoder", "proprio_encoder", "q_networks"}) for name in CONCAT_BASELINES],
         ("mummi_sac", "critic", {"image_encoder", "proprio_encoder", "experts", "q_networks"}),
-        ("db_sac", "auxiliary", {"image_encoder", "proprio_encoder", "db_heads", "projection_head"}),
-        ("mummi_sac", "auxiliary", {"image_encoder", "proprio_encoder", "experts", "joint_transform"}),
+        ("db_sac", "representation", {"image_encoder", "proprio_encoder", "db_heads", "projection_head"}),
+        ("mummi_sac", "representation", {"image_encoder", "proprio_encoder", "experts", "joint_transform"}),
     ],
 )
 def test_gradient_routing_critic_trains_encoders_actor_is_detached(name, active, expected):
     # Noise images: with TinyMultimodalEnv's sparse frames, MuMMI's image expert starts at ReLU(0) and passes no gradient.
     model = filled(make_tiny(name, env=NoisyImageEnv()))
     optimizers = {"actor": model.actor.optimizer, "critic": model.critic.optimizer}
-    if model.auxiliary_optimizer is not None:
-        optimizers["auxiliary"] = model.auxiliary_optimizer
+    if model.representation_optimizer is not None:
+        optimizers["representation"] = model.representation_optimizer
     for optimizer_name, optimizer in optimizers.items():
         for group in optimizer.param_groups:
             group["lr"] = 1e-3 if optimizer_name == active else 0.0
@@ -150,13 +153,13 @@ def test_features_are_the_concatenated_codes(name):
 def test_random_shift_gets_k_and_m_copies_of_the_batch(name, pad, copies, monkeypatch):
     model = filled(make_tiny(name))
     calls: list[tuple[int, int]] = []
-    shift = baselines_common.random_shift
+    shift = engine_sac.random_shift
 
     def spy(images, pad=4, generator=None):
         calls.append((images.shape[0], pad))
         return shift(images, pad, generator)
 
-    monkeypatch.setattr(baselines_common, "random_shift", spy)
+    monkeypatch.setattr(engine_sac, "random_shift", spy)
     model.train(gradient_steps=3, batch_size=BATCH)
     k, m = copies
     # Per gradient step (one image key): K copies of the next observations, then M copies of the observations.
@@ -170,8 +173,10 @@ def test_drq_target_is_the_mean_over_k_augmented_next_observations():
     policy.actor.action_log_prob_from_features = lambda features: (th.tanh(features[:, :2]), features.sum(dim=1))
     data = model.replay_buffer.sample(BATCH)
     ent_coef = th.tensor(0.3)
-    next_inputs = model._augmented(data.next_observations, copies=2)
-    target = model._target_q(next_inputs, data.rewards, data.dones, model.gamma, ent_coef)
+    next_inputs = model._shifted_inputs(data.next_observations, copies=2)
+    with th.no_grad():
+        next_target_features = policy.target_encoder(next_inputs)
+    target = model._td_target(next_inputs, next_target_features, data.rewards, data.dones, model.gamma, ent_coef)
     per_copy = []
     for k in range(2):
         one = {key: value[k * BATCH : (k + 1) * BATCH] for key, value in next_inputs.items()}
@@ -192,13 +197,15 @@ def _copy_shift(images, pad=4, generator=None):
 def test_drq_critic_loss_is_the_mean_over_m_augmented_q_losses(monkeypatch):
     model = filled(make_tiny("drq_sac", env=NoisyImageEnv()))
     policy = model.policy
-    monkeypatch.setattr(baselines_common, "random_shift", _copy_shift)
+    monkeypatch.setattr(engine_sac, "random_shift", _copy_shift)
     policy.actor.action_log_prob_from_features = lambda features: (th.tanh(features[:, :2]), features.sum(dim=1))
     ent_coef = th.exp(model.log_ent_coef.detach())
     np.random.seed(5)
     data = model.replay_buffer.sample(BATCH)
     with th.no_grad():
-        target = model._target_q(model._augmented(data.next_observations, 2), data.rewards, data.dones, model.gamma, ent_coef)
+        next_inputs = model._shifted_inputs(data.next_observations, 2)
+        next_target_features = policy.target_encoder(next_inputs)
+        target = model._td_target(next_inputs, next_target_features, data.rewards, data.dones, model.gamma, ent_coef)
         losses = []
         for m in range(2):
             shifted = {**data.observations, "image": th.roll(data.observations["image"], shifts=m + 1, dims=-1)}
@@ -299,7 +306,7 @@ def test_registry_names_reach_the_right_switches():
     assert (shifted.image_pad, shifted.target_augmentations, shifted.q_augmentations) == (4, 1, 1)
     assert (drq.image_pad, drq.target_augmentations, drq.q_augmentations, drq.encoder_tau) == (4, 2, 2, 0.01)
     db = models["db_sac"]
-    assert type(db) is DBSAC and isinstance(db.policy, DBPolicy) and db.auxiliary_optimizer is not None
+    assert type(db) is DBSAC and isinstance(db.policy, DBPolicy) and db.representation_optimizer is not None
     assert (db.image_pad, db.kl_weight, db.nce_weight, db.likelihood_weight, db.db_learning_rate) == (4, 0.1, 0.01, 0.1, 1e-4)
     mummi = models["mummi_sac"]
     assert type(mummi) is MuMMISAC and isinstance(mummi.policy.encoder, PoEExtractor)

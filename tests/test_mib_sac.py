@@ -58,7 +58,7 @@ def parts(policy: MIBPolicy) -> dict[str, th.nn.Module | th.Tensor]:
 
 def step_with_only(model: SAC, active: str) -> set[str]:
     """One train() step in which only the optimizer named `active` has a non-zero learning rate."""
-    optimizers = {"actor": model.actor.optimizer, "critic": model.critic.optimizer, "mib": model.mib_optimizer}
+    optimizers = {"actor": model.actor.optimizer, "critic": model.critic.optimizer, "mib": model.representation_optimizer}
     for name, optimizer in optimizers.items():
         for group in optimizer.param_groups:
             group["lr"] = 1e-3 if name == active else 0.0
@@ -200,7 +200,7 @@ def test_multi_input_policy_behaves_as_sb3_sac():
     with pytest.warns(UserWarning, match="counts it within each call"):  # as SB3 counts it, 2 acts as 1 here
         ours = SAC("MultiInputPolicy", TinyMultimodalEnv(), **copy.deepcopy(kwargs)).learn(80)
     stock = stable_baselines3.SAC("MultiInputPolicy", TinyMultimodalEnv(), **copy.deepcopy(kwargs)).learn(80)
-    assert ours.mib_optimizer is None
+    assert ours.representation_optimizer is None
     for a, b in zip(ours.policy.state_dict().values(), stock.policy.state_dict().values(), strict=True):
         assert th.equal(a, b)
 

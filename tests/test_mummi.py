@@ -35,9 +35,16 @@ def make_mummi(learning_starts: int = 300, **kwargs) -> MuMMISAC:
 def batch_inputs(model: MuMMISAC, batch_size: int = ACCURACY_BATCH) -> tuple[dict, th.Tensor, dict]:
     """One minibatch as train() feeds the hooks: shifted, preprocessed observations, actions, next observations."""
     data = model.replay_buffer.sample(batch_size)  # type: ignore[union-attr]
-    inputs = model._augmented(data.observations, model.q_augmentations)  # type: ignore[arg-type]
-    next_inputs = model._augmented(data.next_observations, model.target_augmentations)  # type: ignore[arg-type]
+    inputs = model._shifted_inputs(data.observations, model.q_augmentations)  # type: ignore[arg-type]
+    next_inputs = model._shifted_inputs(data.next_observations, model.target_augmentations)  # type: ignore[arg-type]
     return inputs, data.actions, next_inputs
+
+
+def mummi_loss(model: MuMMISAC, features: th.Tensor, actions: th.Tensor, next_inputs: dict, metrics: dict) -> th.Tensor:
+    """The algorithm's own MuMMI loss (its ``_representation_loss`` hook), given what train() gives it."""
+    with th.no_grad():
+        next_target_features = model.policy.target_encoder(next_inputs)
+    return model._representation_loss(features, actions, next_inputs, next_target_features, metrics)
 
 
 def contrastive_accuracy(model: MuMMISAC, batches: int = 4) -> dict[str, float]:
@@ -49,7 +56,7 @@ def contrastive_accuracy(model: MuMMISAC, batches: int = 4) -> dict[str, float]:
         for _ in range(batches):
             inputs, actions, next_inputs = batch_inputs(model)
             metrics: dict[str, th.Tensor] = {}
-            model._auxiliary_loss(model.policy.encoder(inputs), actions, next_inputs, metrics)
+            mummi_loss(model, model.policy.encoder(inputs), actions, next_inputs, metrics)
             for key in KEYS:
                 accuracy[key].append(float(metrics[f"mummi_info_nce_accuracy_{key}"]))
     np.random.set_state(state)
@@ -78,7 +85,7 @@ def test_loss_contrasts_the_predicted_next_state_with_the_next_observations_expe
     inputs, actions, next_inputs = batch_inputs(model, batch_size=32)
     features = model.policy.encoder(inputs)
     metrics: dict[str, th.Tensor] = {}
-    loss = model._auxiliary_loss(features, actions, next_inputs, metrics)
+    loss = mummi_loss(model, features, actions, next_inputs, metrics)
     # By hand: queries g(P(j_t, a_t)); keys the online experts' means on the first shifted copy of o_{t+1}.
     queries = policy.joint_transform(policy.transition(th.cat([features, actions], dim=1)))
     next_means, _ = policy.encoder.expert_distributions({key: value[:32] for key, value in next_inputs.items()})
@@ -88,7 +95,7 @@ def test_loss_contrasts_the_predicted_next_state_with_the_next_observations_expe
     for key, score in zip(KEYS, scores, strict=True):
         assert float(metrics[f"mummi_info_nce_accuracy_{key}"]) == pytest.approx(float(losses.contrastive_accuracy(score)))
     # The keys carry gradient, as in MuMMI: with the query detached, the loss still moves each expert's mean.
-    detached = model._auxiliary_loss(features.detach(), actions, next_inputs, {})
+    detached = mummi_loss(model, features.detach(), actions, next_inputs, {})
     output_biases = [policy.encoder.experts[key][2].bias for key in KEYS]  # [mean, pre-std] of each expert
     for key, grad in zip(KEYS, th.autograd.grad(detached, output_biases), strict=True):
         assert grad[: policy.encoder.features_dim].abs().sum() > 0, key
@@ -113,6 +120,6 @@ def test_save_and_load_keep_the_transition(tmp_path):
     # The same minibatch gives the same MuMMI loss before and after the round trip.
     inputs, actions, next_inputs = batch_inputs(model, batch_size=32)
     with th.no_grad():
-        original = model._auxiliary_loss(model.policy.encoder(inputs), actions, next_inputs, {})
-        reloaded = loaded._auxiliary_loss(loaded.policy.encoder(inputs), actions, next_inputs, {})
+        original = mummi_loss(model, model.policy.encoder(inputs), actions, next_inputs, {})
+        reloaded = mummi_loss(loaded, loaded.policy.encoder(inputs), actions, next_inputs, {})
     assert th.equal(original, reloaded)

@@ -3,12 +3,18 @@
 from __future__ import annotations
 
 import copy
+from pathlib import Path
 
 import numpy as np
+import pytest
 import torch as th
 from conftest import TINY_POLICY_KWARGS, TinyMultimodalEnv
+from stable_baselines3.common.save_util import load_from_zip_file
 
 from sb3_mib import SAC
+from sb3_mib.baselines.registry import CONTENDERS
+
+DATA = Path(__file__).parent / "data"
 
 
 def make_trained(tmp_path, **kwargs) -> SAC:
@@ -56,7 +62,9 @@ def test_exact_round_trip(tmp_path):
         assert th.equal(saved_state[key], loaded_state[key]), key
     # The MIB optimizer's moments come back too, not a fresh Adam.
     for a, b in zip(
-        model.mib_optimizer.state_dict()["state"].values(), loaded.mib_optimizer.state_dict()["state"].values(), strict=True
+        model.representation_optimizer.state_dict()["state"].values(),
+        loaded.representation_optimizer.state_dict()["state"].values(),
+        strict=True,
     ):
         assert th.equal(a["exp_avg"], b["exp_avg"]) and th.equal(a["exp_avg_sq"], b["exp_avg_sq"])
     assert th.equal(model.log_ent_coef, loaded.log_ent_coef)
@@ -88,3 +96,24 @@ def test_replay_buffer_saves_and_loads(tmp_path):
         assert th.equal(saved.next_observations[key], restored.next_observations[key])
     assert th.equal(saved.actions, restored.actions) and th.equal(saved.rewards, restored.rewards)
     loaded.learn(20)  # and training goes on with the loaded buffer
+
+
+@pytest.mark.parametrize("name", ["mib", "db_sac"])
+def test_models_saved_before_the_engine_still_load(name):
+    """Zips written by the code before the engine (commit d81f0e6: ``make(name, TinyMultimodalEnv(), learning_starts=40,
+    batch_size=8, seed=0, policy_kwargs=<the tiny ones>, device="cpu").learn(48).save(...)``) load: the weights, and
+    the representation optimizer's state under its old name (``mib_optimizer``, ``auxiliary_optimizer``)."""
+    path = DATA / f"pre_engine_{name}.zip"
+    _, saved, _ = load_from_zip_file(path, device="cpu", load_data=False)
+    old_name = "mib_optimizer" if name == "mib" else "auxiliary_optimizer"
+    algorithm = CONTENDERS[name].algorithm
+    loaded = algorithm.load(path, env=TinyMultimodalEnv(), device="cpu")
+    for key, value in saved["policy"].items():
+        assert th.equal(loaded.policy.state_dict()[key], value), key
+    restored = loaded.representation_optimizer.state_dict()["state"]
+    assert restored and restored.keys() == saved[old_name]["state"].keys()
+    for index, state in saved[old_name]["state"].items():
+        assert all(th.equal(th.as_tensor(restored[index][k]), th.as_tensor(v)) for k, v in state.items()), index
+    updates = loaded._n_updates
+    loaded.learn(8, reset_num_timesteps=False)  # and it trains on
+    assert loaded.num_timesteps == 56 and loaded._n_updates == updates + 8

@@ -95,7 +95,7 @@ class DBPolicy(ConcatPolicy):
         data.update(latent_dim=self.latent_dim, db_hidden_dim=self.db_hidden_dim, projection_dim=self.projection_dim)
         return data
 
-    def db_parameters(self) -> Iterator[nn.Parameter]:
+    def representation_parameters(self) -> Iterator[nn.Parameter]:
         """What the DB loss trains: the encoders, the transition, generative and projection networks, and W."""
         yield from self.encoder.parameters()
         yield from self.transition.parameters()
@@ -103,6 +103,10 @@ class DBPolicy(ConcatPolicy):
         yield self.generative_std
         yield from self.projection_head.parameters()
         yield self.score_weight
+
+    def ema_pairs(self) -> list[tuple[nn.Module, nn.Module]]:
+        """The target projection head follows the projection head with the target encoder, at ``encoder_tau``."""
+        return [*super().ema_pairs(), (self.projection_head, self.projection_head_target)]
 
     def set_training_mode(self, mode: bool) -> None:
         super().set_training_mode(mode)
@@ -124,6 +128,7 @@ class DBSAC(ConcatSAC):
     """
 
     policy_aliases: ClassVar[dict[str, type[BasePolicy]]] = {"DBPolicy": DBPolicy}
+    engine_policy = DBPolicy
     policy: DBPolicy  # type: ignore[assignment]
 
     def __init__(
@@ -143,32 +148,22 @@ class DBSAC(ConcatSAC):
         self.db_learning_rate = db_learning_rate
         super().__init__(policy, env, image_pad=image_pad, **kwargs)
 
-    def _setup_model(self) -> None:
-        super()._setup_model()
-        if not isinstance(self.policy, DBPolicy):
-            raise ValueError(f"DBSAC trains a DBPolicy (policy='DBPolicy'); got {type(self.policy).__name__}.")
-        self._auxiliary_params = list(self.policy.db_parameters())
-        self.auxiliary_optimizer = th.optim.Adam(self._auxiliary_params, lr=self.db_learning_rate)
-        # The target projection head moves with the target encoder, at encoder_tau.
-        self._encoder_params += list(self.policy.projection_head.parameters())
-        self._encoder_target_params += list(self.policy.projection_head_target.parameters())
+    def _make_representation_optimizer(self) -> th.optim.Optimizer:
+        return th.optim.Adam(self.policy.representation_parameters(), lr=self.db_learning_rate)
 
-    def _auxiliary_loss(
+    def _representation_loss(
         self,
         features: th.Tensor,
         actions: th.Tensor,
         next_inputs: dict[str, th.Tensor],
+        next_target_features: th.Tensor,
         metrics: dict[str, th.Tensor],
-        next_target_features: th.Tensor | None = None,
-        next_online: Any = None,
     ) -> th.Tensor:
         """The DB loss of the module docstring on one minibatch (the first augmented copy of the next observations)."""
         policy = self.policy
         batch = actions.shape[0]
         with th.no_grad():
-            if next_target_features is None:
-                next_target_features = policy.target_encoder({key: value[:batch] for key, value in next_inputs.items()})
-            next_codes = next_target_features[:batch]
+            next_codes = next_target_features[:batch]  # the target encoder's s_{t+1}^- (first shifted copy)
             keys = policy.projection_head_target(next_codes)
         mean, pre_std = policy.transition(th.cat([features, actions], dim=1)).chunk(2, dim=1)
         std = F.softplus(pre_std).clamp(min=1e-3)

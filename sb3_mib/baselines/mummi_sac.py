@@ -172,7 +172,7 @@ class MuMMIPolicy(ConcatPolicy):
         """
         return self.joint_transform(self.transition(th.cat([features, actions], dim=1)))
 
-    def mummi_parameters(self) -> Iterator[nn.Parameter]:
+    def representation_parameters(self) -> Iterator[nn.Parameter]:
         """What MuMMI's loss trains: the encoders, the experts, the transition P and the transform g."""
         yield from self.encoder.parameters()
         yield from self.transition.parameters()
@@ -196,6 +196,7 @@ class MuMMISAC(ConcatSAC):
     """
 
     policy_aliases: ClassVar[dict[str, type[BasePolicy]]] = {"MuMMIPolicy": MuMMIPolicy}
+    engine_policy = MuMMIPolicy
     policy: MuMMIPolicy  # type: ignore[assignment]
 
     def __init__(
@@ -213,40 +214,22 @@ class MuMMISAC(ConcatSAC):
         self.mummi_learning_rate = mummi_learning_rate
         super().__init__(policy, env, image_pad=image_pad, **kwargs)
 
-    def _setup_model(self) -> None:
-        super()._setup_model()
-        if not isinstance(self.policy, MuMMIPolicy):
-            raise ValueError(f"MuMMISAC trains a MuMMIPolicy (policy='MuMMIPolicy'); got {type(self.policy).__name__}.")
-        self._auxiliary_params = list(self.policy.mummi_parameters())
-        self.auxiliary_optimizer = th.optim.Adam(self._auxiliary_params, lr=self.mummi_learning_rate)
+    def _make_representation_optimizer(self) -> th.optim.Optimizer:
+        return th.optim.Adam(self.policy.representation_parameters(), lr=self.mummi_learning_rate)
 
-    def _next_actor_features(self, next_inputs: dict[str, th.Tensor]) -> tuple[th.Tensor, Any]:
-        """With the shared encoder, the experts' pass on the next observations serves both the TD target (their fused
-        code, detached) and the InfoNCE (their means, with gradient): one pass instead of two."""
-        if self.policy.actor_encoder != "shared":
-            return super()._next_actor_features(next_inputs)
-        means, stds = self.policy.encoder.expert_distributions(next_inputs)
-        return self.policy.encoder.fuse(means, stds).detach(), means
-
-    def _auxiliary_loss(
+    def _representation_loss(
         self,
         features: th.Tensor,
         actions: th.Tensor,
         next_inputs: dict[str, th.Tensor],
+        next_target_features: th.Tensor,
         metrics: dict[str, th.Tensor],
-        next_target_features: th.Tensor | None = None,
-        next_online: Any = None,
     ) -> th.Tensor:
-        """``contrastive_coef * sum_m InfoNCE(g(P(j_t, a_t)), mu_m(o_{t+1}))``, mse kernel, first augmented copy.
-
-        :param next_online: the experts' means on the next observations, with gradient (:meth:`_next_actor_features`)
-        """
+        """``contrastive_coef * sum_m InfoNCE(g(P(j_t, a_t)), mu_m(o_{t+1}))``, mse kernel, first augmented copy."""
         policy = self.policy
         batch = actions.shape[0]
         # The online experts, with gradient: the mse kernel pulls each one towards the shared prediction (MuMMI's point).
-        if next_online is None:
-            next_online, _ = policy.encoder.expert_distributions({key: value[:batch] for key, value in next_inputs.items()})
-        next_means = next_online[:, :batch]
+        next_means, _ = policy.encoder.expert_distributions({key: value[:batch] for key, value in next_inputs.items()})
         queries = policy.contrastive_queries(features, actions)
         scores = [mse_scores(queries, means) for means in next_means]
         info_nce = th.stack([losses.info_nce_from_scores(score) for score in scores])

@@ -1,63 +1,50 @@
 """SAC with the Multimodal Information Bottleneck (You & Liu, Neural Networks; paper Algorithm 1).
 
-``sb3_mib.SAC`` is SB3's SAC whose ``train()`` also minimises the MIB objective when the policy is a
-:class:`~sb3_mib.mib.policies.MIBPolicy`. With any other policy (``"MultiInputPolicy"``, ...) it runs
-SB3's own ``SAC.train``.
+``sb3_mib.SAC`` is the engine's SAC (:class:`~sb3_mib.engine.sac.SharedEncoderSAC`, SAC-AE's) whose gradient step
+also minimises the MIB objective when the policy is a :class:`~sb3_mib.mib.policies.MIBPolicy`. With any other
+policy (``"MultiInputPolicy"``, ...) it runs SB3's own ``SAC.train``.
 
-Defaults are the paper's (Table A.1 and the SAC-AE settings it inherits), not SB3's: lr 1e-3, buffer
-100K, 1000 random steps, batch 128, Q target EMA 0.01 and encoder EMA 0.05 every 2 gradient steps, actor
-and temperature updated every 2 gradient steps, initial temperature 0.1. The two intervals count gradient
-steps across ``train()`` calls; with another policy SB3's ``train()`` counts within each call, so its target
-interval defaults to SB3's 1 there (see ``target_update_interval``).
+Algorithm 1, one gradient step: random-shift the minibatch (DrQ); encode o_t once into j_t (e_i, e_p, f); the TD
+target from the target encoder on o_{t+1}; the critic loss, and the MIB loss of Eq. "loss" on the same j_t:
+
+    z_t ~ d_psi(z | j_t)                          the stochastic encoder (reparameterised)
+    KL( d_psi(z | j_t) || N(0, I) )               the upper bound of I(z_t; c_t^p, c_t^i)
+    InfoNCE( l(m(z_t, a_t)), l^-(z_{t+1}^-) ; W )  the lower bound of I(z_t, a_t; z_{t+1}), z_{t+1}^- from the targets
+    L_MIB = alpha KL - InfoNCE
+
+each minimised by its own Adam (the critic's, MIB's); then the actor and the temperature on j_t detached; then the
+EMAs of the target encoder and the target projection head.
 """
 
 from __future__ import annotations
 
-import warnings
-from collections import defaultdict
-from collections.abc import Callable, Sequence
-from typing import Any, ClassVar, TypeVar
+from typing import Any, ClassVar
 
 import torch as th
-from gymnasium import spaces
 from stable_baselines3 import SAC as SB3SAC
-from stable_baselines3.common.buffers import ReplayBuffer
-from stable_baselines3.common.logger import Logger
-from stable_baselines3.common.noise import ActionNoise
 from stable_baselines3.common.policies import BasePolicy
-from stable_baselines3.common.preprocessing import is_image_space, preprocess_obs
-from stable_baselines3.common.type_aliases import DictReplayBufferSamples, GymEnv, MaybeCallback, Schedule
+from stable_baselines3.common.type_aliases import GymEnv
 from stable_baselines3.sac.policies import SACPolicy
 
-from sb3_mib import compiling, losses
-from sb3_mib.augment import random_shift
-from sb3_mib.buffers import FrameStackReplayBuffer
+from sb3_mib import losses
+from sb3_mib.engine.sac import SharedEncoderSAC
 from sb3_mib.mib.policies import MIBPolicy, building_for_mib
 
-SelfSAC = TypeVar("SelfSAC", bound="SAC")
 
-
-class SAC(SB3SAC):
+class SAC(SharedEncoderSAC):
     """Soft Actor-Critic that trains the MIB representation (paper Sec. 4) alongside the agent.
 
-    Every argument of :class:`stable_baselines3.SAC` is accepted (with the paper's defaults), plus:
+    Every argument of :class:`stable_baselines3.SAC` is accepted, with the paper's defaults (see
+    :class:`~sb3_mib.engine.sac.SharedEncoderSAC` for those and for ``encoder_tau``, ``actor_update_interval``,
+    ``image_pad``, ``compile``, ``target_update_interval``), plus:
 
+    :param policy: ``"MIBPolicy"`` (or any SB3 SAC policy, which SB3's SAC trains)
+    :param env: the training env
     :param kl_coef: the paper's alpha, weight of the KL upper bound of I(z_t; c_t^p, c_t^i); 0 is the Non-KL ablation
     :param mib_loss: train the MIB objective; False is the Non-Loss ablation (encoders trained by the critic only)
     :param mib_learning_rate: learning rate of the MIB optimizer (Adam; 1e-4, constant: SB3's ``learning_rate``
         schedule drives the actor, the critic and the temperature only)
-    :param encoder_tau: EMA rate of the target encoders and the target projection head (0.05)
-    :param actor_update_interval: update the actor and the temperature every this many gradient steps (2)
-    :param image_pad: random-shift padding in pixels for image keys (4; 0 turns augmentation off)
-    :param compile: run each gradient step as one ``torch.compile`` graph (CUDA graphs on CUDA, inductor on CPU; see
-        :mod:`sb3_mib.compiling`); a dict passes ``torch.compile``'s options. The same computation as eager (the same
-        numbers with ``torch._inductor.config.fallback_random``, which makes compiled code draw eager's random
-        numbers); the first ``train()`` pays the compilation (two graphs: the steps with and without the actor's
-        update). It is not saved with the model: pass ``compile=True`` to ``load`` to compile a loaded model.
-    :param target_update_interval: update the target networks every this many gradient steps. Default: 2 (the
-        paper's) with sb3-mib's policies (``"MIBPolicy"`` and the baselines'), whose ``train()`` counts gradient
-        steps across calls; 1 (SB3's) with other policies, since SB3's ``train()`` counts within each call, where
-        any interval acts as 1 at ``gradient_steps=1`` (a warning says so if one is given)
+    :param kwargs: the engine's (and SB3's SAC's) other arguments
 
     With ``"MIBPolicy"`` and an env that exposes ``frame_stack`` (all sb3-mib tasks), the replay buffer defaults
     to :class:`~sb3_mib.buffers.FrameStackReplayBuffer`, which stores each frame once (about 5.9x less memory than
@@ -65,412 +52,60 @@ class SAC(SB3SAC):
     """
 
     policy_aliases: ClassVar[dict[str, type[BasePolicy]]] = {**SB3SAC.policy_aliases, "MIBPolicy": MIBPolicy}
+    engine_policy = MIBPolicy
     policy: MIBPolicy  # type: ignore[assignment]
-    # The policies this class's own train() trains (subclasses name their own): the frame-once replay buffer is their
-    # default, and their step intervals count gradient steps across train() calls.
-    frame_once_policies: ClassVar[tuple[type[BasePolicy], ...]] = (MIBPolicy,)
-    mib_optimizer: th.optim.Adam | None
-    # Views of the policy's parameters, rebuilt by _setup_model: what each optimizer steps and each EMA moves.
-    _q_params: list[th.Tensor]
-    _q_target_params: list[th.Tensor]
-    _encoder_params: list[th.Tensor]
-    _encoder_target_params: list[th.Tensor]
+    shift_observations_first = True
 
     def __init__(
         self,
         policy: str | type[SACPolicy],
         env: GymEnv | str,
-        learning_rate: float | Schedule = 1e-3,
-        buffer_size: int = 100_000,
-        learning_starts: int = 1000,
-        batch_size: int = 128,
-        tau: float = 0.01,
-        gamma: float = 0.99,
-        train_freq: int | tuple[int, str] = 1,
-        gradient_steps: int = 1,
-        action_noise: ActionNoise | None = None,
-        replay_buffer_class: type[ReplayBuffer] | None = None,
-        replay_buffer_kwargs: dict[str, Any] | None = None,
-        optimize_memory_usage: bool = False,
-        n_steps: int = 1,
-        ent_coef: str | float = "auto_0.1",
-        target_update_interval: int | None = None,
-        target_entropy: str | float = "auto",
-        use_sde: bool = False,
-        sde_sample_freq: int = -1,
-        use_sde_at_warmup: bool = False,
-        stats_window_size: int = 100,
-        tensorboard_log: str | None = None,
-        policy_kwargs: dict[str, Any] | None = None,
-        verbose: int = 0,
-        seed: int | None = None,
-        device: th.device | str = "auto",
         kl_coef: float = 1e-4,
         mib_loss: bool = True,
         mib_learning_rate: float = 1e-4,
-        encoder_tau: float = 0.05,
-        actor_update_interval: int = 2,
-        image_pad: int = 4,
-        compile: bool | dict[str, Any] = False,
-        _init_setup_model: bool = True,
+        **kwargs: Any,
     ):
         if kl_coef < 0:
             raise ValueError(f"kl_coef (the paper's alpha) must be >= 0, got {kl_coef}; use 0 for the Non-KL ablation.")
-        if not 0.0 < encoder_tau <= 1.0:
-            raise ValueError(f"encoder_tau must be in (0, 1], got {encoder_tau}.")
-        if image_pad < 0:
-            raise ValueError(f"image_pad must be >= 0 pixels, got {image_pad}.")
-        if actor_update_interval < 1 or (target_update_interval is not None and target_update_interval < 1):
-            raise ValueError("actor_update_interval and target_update_interval must be >= 1.")
         self.kl_coef = kl_coef
         self.mib_loss = mib_loss
         self.mib_learning_rate = mib_learning_rate
-        self.encoder_tau = encoder_tau
-        self.actor_update_interval = actor_update_interval
-        self.image_pad = image_pad
-        self.compile = compile
-        self.mib_optimizer = None
-        self._compiled_update: Callable[..., tuple[th.Tensor, tuple[str, ...]]] | None = None  # built by train()
-        self._learning_rate: th.Tensor | None = None  # SB3's current learning rate, on the device, for the compiled step
-        self._compiled_adams: dict[str, compiling.CompiledAdam] = {}
-        self._scaled_keys: frozenset[str] | None = None  # the image keys _preprocess scales to [0, 1]
-        # Training metrics summed on the device between two log dumps (see _end_train).
-        self._metric_sums: dict[str, th.Tensor] = {}
-        self._metric_counts: dict[str, int] = {}
-        self._in_train = False
-        super().__init__(
-            policy,
-            env,
-            learning_rate=learning_rate,
-            buffer_size=buffer_size,
-            learning_starts=learning_starts,
-            batch_size=batch_size,
-            tau=tau,
-            gamma=gamma,
-            train_freq=train_freq,
-            gradient_steps=gradient_steps,
-            action_noise=action_noise,
-            replay_buffer_class=replay_buffer_class,
-            replay_buffer_kwargs=replay_buffer_kwargs,
-            optimize_memory_usage=optimize_memory_usage,
-            n_steps=n_steps,
-            ent_coef=ent_coef,
-            target_update_interval=1 if target_update_interval is None else target_update_interval,
-            target_entropy=target_entropy,
-            use_sde=use_sde,
-            sde_sample_freq=sde_sample_freq,
-            use_sde_at_warmup=use_sde_at_warmup,
-            stats_window_size=stats_window_size,
-            tensorboard_log=tensorboard_log,
-            policy_kwargs=policy_kwargs,
-            verbose=verbose,
-            seed=seed,
-            device=device,
-            _init_setup_model=False,
-        )
-        # This class's own train() (which counts across calls) runs for its policies; SB3's runs for the others.
-        counts_across_calls = issubclass(self.policy_class, self.frame_once_policies)
-        if target_update_interval is None:
-            self.target_update_interval = 2 if counts_across_calls else 1
-        elif not counts_across_calls and 0 < self.gradient_steps < target_update_interval:
-            warnings.warn(
-                f"target_update_interval={target_update_interval} with {self.policy_class.__name__}: SB3's train() counts "
-                f"it within each call of gradient_steps={self.gradient_steps}, so targets update at every call. "
-                "Raise gradient_steps, or use sb3-mib's policies, whose train() counts across calls.",
-                stacklevel=2,
-            )
-        if _init_setup_model:
-            self._setup_model()
+        super().__init__(policy, env, **kwargs)
 
     @property
     def is_mib(self) -> bool:
         """Whether this model trains the MIB representation (its policy is a MIBPolicy)."""
         return isinstance(self.policy, MIBPolicy)
 
-    def _choose_replay_buffer(self) -> None:
-        """Store each frame once (FrameStackReplayBuffer) when the env says how it stacks its frames."""
-        if (
-            self.replay_buffer_class is not None
-            or self.env is None
-            or not issubclass(self.policy_class, self.frame_once_policies)
-        ):
-            return
-        # has_attr, not get_attr in a try: a SubprocVecEnv worker asked for a missing attribute dies (EOFError).
-        if not self.env.has_attr("frame_stack"):
-            return  # no stacking contract: SB3's DictReplayBuffer stores whole observations
-        frame_stacks = self.env.get_attr("frame_stack")
-        self.replay_buffer_class = FrameStackReplayBuffer
-        self.replay_buffer_kwargs = {"frame_stack": int(frame_stacks[0]), **self.replay_buffer_kwargs}
-
     def _setup_model(self) -> None:
-        if self.compile and not issubclass(self.policy_class, self.frame_once_policies):
-            raise ValueError(
-                f"compile=True compiles {type(self).__name__}'s own gradient step, which trains "
-                f"{', '.join(p.__name__ for p in self.frame_once_policies)}; with {self.policy_class.__name__} SB3's "
-                "train() runs: pass compile=False."
-            )
-        self._compiled_update = None  # a loaded or re-set-up model compiles its own step again
-        self._compiled_adams = {}
-        self._choose_replay_buffer()
-        token = building_for_mib.set(True)
+        token = building_for_mib.set(True)  # MIBPolicy warns when another algorithm builds it
         try:
             super()._setup_model()
         finally:
             building_for_mib.reset(token)
-        if isinstance(self.observation_space, spaces.Dict):
-            self._scaled_keys = frozenset(
-                key
-                for key, space in self.observation_space.spaces.items()
-                if self.policy.normalize_images and is_image_space(space)
-            )
-        if not self.is_mib:
-            return
-        self.mib_optimizer = th.optim.Adam(self.policy.mib_parameters(), lr=self.mib_learning_rate, fused=True)
-        if self.ent_coef_optimizer is not None and self.log_ent_coef is not None:
-            # SAC-AE's temperature optimizer uses beta1 = 0.5.
-            self.ent_coef_optimizer = th.optim.Adam([self.log_ent_coef], lr=self.lr_schedule(1), betas=(0.5, 0.999))
-        policy = self.policy
-        self._q_params = [p for q in policy.critic.q_networks for p in q.parameters()]
-        self._q_target_params = [p for q in policy.critic_target.q_networks for p in q.parameters()]
-        self._encoder_params = [*policy.encoder.parameters(), *policy.projection_head.parameters()]
-        self._encoder_target_params = [*policy.target_encoder.parameters(), *policy.projection_head_target.parameters()]
-        self._critic_params = [p for group in policy.critic.optimizer.param_groups for p in group["params"]]
-        self._actor_params = [p for group in policy.actor.optimizer.param_groups for p in group["params"]]
-        self._mib_params = list(policy.mib_parameters())
 
-    def _augment(self, observations: dict[str, th.Tensor]) -> dict[str, th.Tensor]:
-        # Only the encoder's keys go on (Non-Img must not pay for scaling images it never reads).
-        encoder = self.policy.encoder
-        images = {key: random_shift(observations[key], self.image_pad) for key in encoder.image_keys}
-        return {**{key: observations[key] for key in encoder.vector_keys}, **images}
+    def _make_representation_optimizer(self) -> th.optim.Optimizer | None:
+        if not self.mib_loss:
+            return None  # Non-Loss: the critic alone trains the encoders
+        return th.optim.Adam(self.policy.representation_parameters(), lr=self.mib_learning_rate, fused=True)
 
-    def _preprocess(self, observations: dict[str, th.Tensor]) -> dict[str, th.Tensor]:
-        """SB3's ``preprocess_obs`` (float, images scaled to [0, 1]), with the keys to scale chosen once: its checks of
-        the spaces' bounds would otherwise run (and, compiled, break the graph) at every step."""
-        assert self._scaled_keys is not None
-        spaces_ = self.observation_space.spaces  # type: ignore[attr-defined]
-        inputs = {}
-        for key, value in observations.items():
-            if not isinstance(spaces_[key], spaces.Box):  # one-hot encodings: SB3's own
-                inputs[key] = preprocess_obs(value, spaces_[key], self.policy.normalize_images)
-            else:
-                inputs[key] = value.float() / 255.0 if key in self._scaled_keys else value.float()
-        return inputs  # type: ignore[return-value]
-
-    def _step(self, role: str, grads: Sequence[th.Tensor]) -> None:
-        """One step of the optimizer of ``role`` (a key of :meth:`_optimizers`) with these gradients of its parameters:
-        ``optimizer.step()``, or under ``compile=True`` the same Adam update inside the graph (``CompiledAdam``).
-
-        The actor, the critic and the temperature follow SB3's ``learning_rate`` schedule; the representation
-        optimizer (MIB's, the baselines') keeps its own constant rate.
-        """
-        if th.compiler.is_compiling():
-            self._compiled_adams[role].step(grads, None if role == "representation" else self._learning_rate)
-            return
-        optimizer = self._optimizers()[role]
-        for param, grad in zip([p for group in optimizer.param_groups for p in group["params"]], grads, strict=True):
-            param.grad = grad
-        optimizer.step()
-
-    def train(self, gradient_steps: int, batch_size: int = 64) -> None:
-        if not isinstance(self.policy, self.frame_once_policies):
-            return super().train(gradient_steps, batch_size)  # SB3's own update for SB3's policies
-        metrics = self._begin_train()
-        for gradient_step in range(gradient_steps):
-            step = self._n_updates + gradient_step
-            update_actor, update_targets = step % self.actor_update_interval == 0, step % self.target_update_interval == 0
-            for name, value in self._gradient_step(batch_size, update_actor, update_targets).items():
-                metrics[name].append(value)
-        self._end_train(gradient_steps, metrics)
-
-    def _update(self, data: DictReplayBufferSamples, update_actor: bool, update_targets: bool) -> dict[str, th.Tensor]:
-        """One gradient step of Algorithm 1 on a sampled minibatch; returns its metrics (tensors, on the device).
-
-        :param data: the minibatch, as the replay buffer returns it
-        :param update_actor: also step the actor and the temperature (every ``actor_update_interval`` steps)
-        :param update_targets: also move the target networks (every ``target_update_interval`` steps)
-        """
-        policy, actor = self.policy, self.policy.actor
-        metrics: dict[str, th.Tensor] = {}
-        # Random-shift the minibatch's images (DrQ).
-        obs, next_obs = self._augment(data.observations), self._augment(data.next_observations)  # type: ignore[arg-type]
-        discounts = data.discounts if data.discounts is not None else self.gamma
-        ent_coef = th.exp(self.log_ent_coef.detach()) if self.log_ent_coef is not None else self.ent_coef_tensor
-
-        # Joint representation j_t (Eq. "encoding"), computed once and shared by the critic and MIB losses.
-        inputs = self._preprocess(obs)
-        joint = policy.encoder(inputs)
-        with th.no_grad():
-            next_inputs = self._preprocess(next_obs)  # scaled once for both the online and the target encoder
-            next_actions, next_log_prob = actor.action_log_prob_from_features(policy.actor_extractor(next_inputs))
-            next_joint_target = policy.target_encoder(next_inputs)
-            next_q = policy.q_values(next_joint_target, next_actions, target=True).min(dim=1, keepdim=True).values
-            target_q = data.rewards + (1 - data.dones) * discounts * (next_q - ent_coef * next_log_prob.reshape(-1, 1))
-        # SAC-AE's critic loss: the sum of both Q networks' MSE; it trains the Q networks and the encoders up to j_t.
-        critic_loss = (policy.q_values(joint, data.actions) - target_q).pow(2).mean(dim=0).sum()
-        metrics["critic_loss"] = critic_loss.detach()
-
-        mib_loss = self._mib_loss(joint, data.actions, next_joint_target, metrics) if self.mib_loss else None
-        self._update_critic(critic_loss, mib_loss, self._mib_params)
-
-        # Actor and temperature (no gradient into the critic's encoder); EMA of the targets at the paper's two rates.
-        self._update_actor_and_targets(update_actor, update_targets, joint, inputs, ent_coef, metrics)
-        return metrics
-
-    # The steps of train() that MIB and the concatenation baselines (sb3_mib.baselines.common) share.
-
-    def _begin_train(self) -> dict[str, list[th.Tensor]]:
-        """Training mode and SB3's learning-rate schedule (actor, critic, temperature); returns the metric store."""
-        self._in_train = True  # SB3's code below reads the logger: that must not read the pending metrics
-        self.policy.set_training_mode(True)
-        optimizers: list[th.optim.Optimizer] = [self.policy.actor.optimizer, self.policy.critic.optimizer]
-        if self.ent_coef_optimizer is not None:
-            optimizers.append(self.ent_coef_optimizer)
-        self._update_learning_rate(optimizers)
-        if self.compile:
-            self._prepare_compiled_update()
-            assert self._learning_rate is not None
-            self._learning_rate.fill_(self.lr_schedule(self._current_progress_remaining))  # no recompilation, no sync
-        return defaultdict(list)
-
-    def _gradient_step(self, batch_size: int, update_actor: bool, update_targets: bool) -> dict[str, th.Tensor]:
-        """Sample a minibatch and run :meth:`_update` on it, eager or compiled (``compile=True``).
-
-        A buffer whose frames live on the device draws the minibatch inside the step, and so inside its compiled
-        graph (``FrameStackReplayBuffer.draw``); any other buffer samples on the host first.
-        """
-        buffer = self.replay_buffer
-        data: DictReplayBufferSamples | None = None
-        if isinstance(buffer, FrameStackReplayBuffer) and buffer.storage == "device":
-            if self._vec_normalize_env is not None:
-                raise ValueError("A replay buffer on the device cannot apply VecNormalize: use storage='host'.")
-            buffer._mirror()  # built here if missing (after a reset or a load), never inside the graph
-        else:
-            data = buffer.sample(batch_size, env=self._vec_normalize_env)  # type: ignore[union-attr, assignment]
-        if self._compiled_update is None:
-            return self._sampled_update(data, batch_size, update_actor, update_targets)
-        values, names = self._compiled_update(data, batch_size, update_actor, update_targets)
-        if self.device.type == "cuda":
-            values = values.clone()  # the next CUDA-graph replay overwrites its outputs
-        return dict(zip(names, values, strict=True))
-
-    def _sampled_update(
-        self, data: DictReplayBufferSamples | None, batch_size: int, update_actor: bool, update_targets: bool
-    ) -> dict[str, th.Tensor]:
-        if data is None:
-            assert isinstance(self.replay_buffer, FrameStackReplayBuffer)
-            data = self.replay_buffer.draw(batch_size)
-        return self._update(data, update_actor, update_targets)
-
-    def _stacked_update(
-        self, data: DictReplayBufferSamples | None, batch_size: int, update_actor: bool, update_targets: bool
-    ) -> tuple[th.Tensor, tuple[str, ...]]:
-        # What gets compiled: the metrics leave the graph as one tensor (one output to copy out of a CUDA graph).
-        metrics = self._sampled_update(data, batch_size, update_actor, update_targets)
-        return th.stack([value.float().reshape(()) for value in metrics.values()]), tuple(metrics)
-
-    def _optimizers(self) -> dict[str, th.optim.Optimizer]:
-        """Every optimizer a gradient step steps, by role: critic, actor, temperature, representation."""
-        optimizers = {"critic": self.policy.critic.optimizer, "actor": self.policy.actor.optimizer}
-        if self.ent_coef_optimizer is not None:
-            optimizers["temperature"] = self.ent_coef_optimizer
-        if self.mib_optimizer is not None and self.mib_loss:
-            optimizers["representation"] = self.mib_optimizer
-        return optimizers
-
-    def _prepare_compiled_update(self) -> None:
-        """Compile the gradient step on first use, and again when an optimizer's state was replaced (a load)."""
-        if self._compiled_update is not None and all(adam.is_current() for adam in self._compiled_adams.values()):
-            return
-        capturable = self.device.type == "cuda"
-        self._compiled_adams = {role: compiling.CompiledAdam(opt, capturable) for role, opt in self._optimizers().items()}
-        self._learning_rate = th.zeros((), device=self.device)
-        th._dynamo.mark_static_address(self._learning_rate)
-        options = self.compile if isinstance(self.compile, dict) else None
-        self._compiled_update = compiling.compile_step(self._stacked_update, self.device, options)
-
-    def _update_critic(
-        self, critic_loss: th.Tensor, auxiliary_loss: th.Tensor | None = None, auxiliary_params: Sequence[th.Tensor] = ()
-    ) -> None:
-        """Step the critic's optimizer on the critic loss and, when given, the representation optimizer on a
-        representation loss over ``auxiliary_params`` (its parameters). Both gradients are taken from the same forward
-        pass before either step, so each Adam gets its own loss's gradient (CURL's and SAC-AE's separate encoder
-        updates)."""
-        if auxiliary_loss is None:
-            self._step("critic", th.autograd.grad(critic_loss, self._critic_params))
-            return
-        critic_grads = th.autograd.grad(critic_loss, self._critic_params, retain_graph=True)
-        auxiliary_grads = th.autograd.grad(auxiliary_loss, auxiliary_params)
-        self._step("critic", critic_grads)
-        self._step("representation", auxiliary_grads)
-
-    def _update_actor_and_targets(
+    def _representation_loss(
         self,
-        update_actor: bool,
-        update_targets: bool,
         features: th.Tensor,
-        inputs: dict[str, th.Tensor],
-        ent_coef: th.Tensor,
+        actions: th.Tensor,
+        next_inputs: dict[str, th.Tensor],
+        next_target_features: th.Tensor,
         metrics: dict[str, th.Tensor],
-    ) -> None:
-        """The actor and temperature step (``update_actor``) and the EMA of the Q networks and the encoders
-        (``update_targets``).
-
-        The Q networks judge the actor's actions on the critic's ``features``, detached; the actor reads the same
-        features (``actor_encoder="shared"``) or its own copy of the encoder on ``inputs``, whose conv trunks are
-        read detached (``"sac_ae"``). Either way no actor gradient reaches the critic's encoder.
-        """
-        if update_actor:
-            q_features = features.detach()
-            shared = self.policy.actor_encoder == "shared"
-            actor_features = q_features if shared else self.policy.actor_extractor(inputs)
-            self._update_actor_and_temperature(actor_features, q_features, ent_coef, metrics)
-        if update_targets:
-            with th.no_grad():  # target <- target + tau (online - target): one fused kernel per list, no Python loop
-                th._foreach_lerp_(self._q_target_params, self._q_params, self.tau)
-                th._foreach_lerp_(self._encoder_target_params, self._encoder_params, self.encoder_tau)
-
-    def _end_train(self, gradient_steps: int, metrics: dict[str, list[th.Tensor]]) -> None:
-        """Count the updates and add the metrics to running sums kept on the device: no gradient step waits for it.
-
-        The sums are recorded in SB3's logger (as means, one device-to-host transfer for all of them) when the logger
-        is next used: when SB3 dumps its logs, when an evaluation callback logs, or when a user reads
-        ``model.logger.name_to_value``. ``train/<name>`` is then the mean over every gradient step since.
-        """
-        self._n_updates += gradient_steps
-        self._logger.record("train/n_updates", self._n_updates, exclude="tensorboard")
-        for name, values in metrics.items():
-            self._metric_sums[name] = self._metric_sums.get(name, 0) + th.stack(values).float().sum()
-            self._metric_counts[name] = self._metric_counts.get(name, 0) + len(values)
-        self._in_train = False
-
-    def _record_metrics(self) -> None:
-        """Record the means of the pending metric sums in SB3's logger (one transfer) and start new sums."""
-        if not self._metric_sums:
-            return
-        names = list(self._metric_sums)
-        means = th.stack([self._metric_sums[name] / self._metric_counts[name] for name in names]).cpu().numpy()
-        self._metric_sums, self._metric_counts = {}, {}
-        for name, value in zip(names, means, strict=True):
-            self._logger.record(f"train/{name}", float(value))
-
-    @property
-    def logger(self) -> Logger:
-        """SB3's logger, holding the training metrics still pending on the device (recorded on this access, except
-        from inside ``train()``, where reading them would make every gradient step wait for the device)."""
-        if not self._in_train:
-            self._record_metrics()
-        return self._logger
-
-    def _mib_loss(
-        self, joint: th.Tensor, actions: th.Tensor, next_joint_target: th.Tensor, metrics: dict[str, th.Tensor]
-    ) -> th.Tensor:
-        """The MIB objective of Eq. "loss" on one minibatch; records its terms in ``metrics``."""
+    ) -> th.Tensor | None:
+        """The MIB objective of Eq. "loss" on one minibatch: ``features`` is j_t, ``next_target_features`` the target
+        encoder's j_{t+1}; records its terms in ``metrics``."""
+        if not self.mib_loss:
+            return None
         policy = self.policy
-        mean, std = policy.encoder.bottleneck(joint)
+        mean, std = policy.encoder.bottleneck(features)
         z = mean + std * th.randn_like(std)  # reparameterisation trick
         with th.no_grad():
-            next_mean, next_std = policy.target_encoder.bottleneck(next_joint_target)
+            next_mean, next_std = policy.target_encoder.bottleneck(next_target_features)
             keys = policy.projection_head_target(next_mean + next_std * th.randn_like(next_std))
         queries = policy.projection_head(policy.prediction_head(th.cat([z, actions], dim=1)))
         scores = losses.bilinear_scores(queries, keys, policy.score_weight)
@@ -482,55 +117,6 @@ class SAC(SB3SAC):
         metrics["mib_loss"] = loss.detach()
         metrics["info_nce_accuracy"] = losses.contrastive_accuracy(scores.detach())
         return loss
-
-    def _update_actor_and_temperature(
-        self, actor_features: th.Tensor, q_features: th.Tensor, ent_coef: th.Tensor, metrics: dict[str, th.Tensor]
-    ) -> None:
-        policy = self.policy
-        actions_pi, log_prob = policy.actor.action_log_prob_from_features(actor_features)
-        log_prob = log_prob.reshape(-1, 1)
-        min_q_pi = policy.q_values(q_features, actions_pi).min(dim=1, keepdim=True).values
-        actor_loss = (ent_coef * log_prob - min_q_pi).mean()
-        self._step("actor", th.autograd.grad(actor_loss, self._actor_params))
-        metrics["actor_loss"] = actor_loss.detach()
-        metrics["ent_coef"] = ent_coef.reshape(())
-        if self.ent_coef_optimizer is not None and self.log_ent_coef is not None:
-            assert isinstance(self.target_entropy, float)
-            ent_coef_loss = -(self.log_ent_coef * (log_prob.detach() + self.target_entropy)).mean()
-            self._step("temperature", th.autograd.grad(ent_coef_loss, [self.log_ent_coef]))
-            metrics["ent_coef_loss"] = ent_coef_loss.detach()
-
-    def learn(
-        self: SelfSAC,
-        total_timesteps: int,
-        callback: MaybeCallback = None,
-        log_interval: int = 4,
-        tb_log_name: str = "SAC",
-        reset_num_timesteps: bool = True,
-        progress_bar: bool = False,
-    ) -> SelfSAC:
-        return super().learn(
-            total_timesteps=total_timesteps,
-            callback=callback,
-            log_interval=log_interval,
-            tb_log_name=tb_log_name,
-            reset_num_timesteps=reset_num_timesteps,
-            progress_bar=progress_bar,
-        )
-
-    def _excluded_save_params(self) -> list[str]:
-        # The parameter lists are views of the policy, rebuilt by _setup_model.
-        derived = ["_q_params", "_q_target_params", "_encoder_params", "_encoder_target_params", "_critic_params"]
-        metrics = ["_metric_sums", "_metric_counts", "_in_train"]
-        # compile is a choice of this process (SAC.load(path, compile=True)), not a property of the weights.
-        compiled = ["compile", "_compiled_update", "_compiled_adams", "_learning_rate", "_scaled_keys"]
-        return [*super()._excluded_save_params(), *derived, "_actor_params", "_mib_params", *metrics, *compiled]
-
-    def _get_torch_save_params(self) -> tuple[list[str], list[str]]:
-        state_dicts, variables = super()._get_torch_save_params()
-        if self.mib_optimizer is not None:
-            state_dicts.append("mib_optimizer")
-        return state_dicts, variables
 
 
 MIBSAC = SAC

@@ -1,0 +1,590 @@
+"""The engine: SAC-AE's SAC on one shared encoder, which MIB and every baseline train with (paper Sec. 5, "we use
+SAC-AE's implementation with all of its hyperparameters").
+
+:class:`SharedEncoderSAC` is SB3's SAC whose ``train()`` runs SAC-AE's gradient step when the policy is the
+engine's (:attr:`SharedEncoderSAC.engine_policy`); with any other policy (``"MultiInputPolicy"``, ...) it is SB3's
+SAC. One gradient step (:meth:`SharedEncoderSAC._update`):
+
+1. random shifts of the observations and the next observations (DrQ), ``q_augmentations`` (M) and
+   ``target_augmentations`` (K) copies of each (1 and 1 but for DrQ);
+2. the soft TD target, from the target encoder and the target Q networks, averaged over the K copies;
+3. the critic loss (the sum of both Q networks' MSE, averaged over the M copies), and the method's
+   representation loss (:meth:`~SharedEncoderSAC._representation_loss`) on the same forward pass; their gradients
+   are taken before either optimizer steps;
+4. every ``actor_update_interval`` steps the actor and the temperature, on the critic's features detached;
+5. every ``target_update_interval`` steps the EMAs: the Q networks at ``tau``, the encoder and the method's
+   target heads at ``encoder_tau``.
+
+A method subclasses it with its policy (:attr:`~SharedEncoderSAC.engine_policy`), its representation loss and its
+optimizer (:meth:`~SharedEncoderSAC._make_representation_optimizer`); the optimizer is saved as
+``representation_optimizer`` whatever the method.
+
+Defaults are the paper's (Table A.1 and the SAC-AE settings it inherits), not SB3's: lr 1e-3, buffer 100K, 1000
+random steps, batch 128, Q target EMA 0.01 and encoder EMA 0.05 every 2 gradient steps, actor and temperature
+updated every 2 gradient steps, initial temperature 0.1. The two intervals count gradient steps across ``train()``
+calls; with another policy SB3's ``train()`` counts within each call, so its target interval defaults to SB3's 1
+there (see ``target_update_interval``).
+"""
+
+from __future__ import annotations
+
+import warnings
+from collections import defaultdict
+from collections.abc import Callable, Sequence
+from typing import Any, ClassVar, TypeVar
+
+import torch as th
+from gymnasium import spaces
+from stable_baselines3 import SAC as SB3SAC
+from stable_baselines3.common.buffers import ReplayBuffer
+from stable_baselines3.common.logger import Logger
+from stable_baselines3.common.noise import ActionNoise
+from stable_baselines3.common.preprocessing import is_image_space, preprocess_obs
+from stable_baselines3.common.save_util import load_from_zip_file
+from stable_baselines3.common.type_aliases import DictReplayBufferSamples, GymEnv, MaybeCallback, Schedule, TensorDict
+from stable_baselines3.sac.policies import SACPolicy
+
+from sb3_mib import compiling
+from sb3_mib.augment import random_shift
+from sb3_mib.buffers import FrameStackReplayBuffer
+from sb3_mib.engine.policies import SharedEncoderPolicy
+
+__all__ = ["SharedEncoderSAC"]
+
+SelfSharedEncoderSAC = TypeVar("SelfSharedEncoderSAC", bound="SharedEncoderSAC")
+
+# What the representation optimizer was saved as before the engine gave it one name (MIB's; DB's and MuMMI's).
+_OLD_OPTIMIZER_NAMES = ("mib_optimizer", "auxiliary_optimizer")
+
+
+def _repeat(tensor: th.Tensor, copies: int) -> th.Tensor:
+    return tensor if copies == 1 else tensor.repeat(copies, *([1] * (tensor.dim() - 1)))
+
+
+class SharedEncoderSAC(SB3SAC):
+    """SAC-AE's SAC on a :class:`~sb3_mib.engine.policies.SharedEncoderPolicy`; the base of MIB and the baselines.
+
+    Every argument of :class:`stable_baselines3.SAC` is accepted (with the paper's defaults), plus:
+
+    :param encoder_tau: EMA rate of the target encoder and the method's target heads (0.05)
+    :param actor_update_interval: update the actor and the temperature every this many gradient steps (2)
+    :param image_pad: random-shift padding in pixels for image keys (4; 0 turns augmentation off)
+    :param compile: run each gradient step as one ``torch.compile`` graph (CUDA graphs on CUDA, inductor on CPU; see
+        :mod:`sb3_mib.compiling`); a dict passes ``torch.compile``'s options. The same computation as eager (the same
+        numbers with ``torch._inductor.config.fallback_random``, which makes compiled code draw eager's random
+        numbers); the first ``train()`` pays the compilation (two graphs: the steps with and without the actor's
+        update). It is not saved with the model: pass ``compile=True`` to ``load`` to compile a loaded model.
+    :param target_update_interval: update the target networks every this many gradient steps. Default: 2 (the
+        paper's) with the engine's policies, whose ``train()`` counts gradient steps across calls; 1 (SB3's) with
+        other policies, since SB3's ``train()`` counts within each call, where any interval acts as 1 at
+        ``gradient_steps=1`` (a warning says so if one is given)
+
+    With the engine's policy and an env that exposes ``frame_stack`` (all sb3-mib tasks), the replay buffer defaults
+    to :class:`~sb3_mib.buffers.FrameStackReplayBuffer`, which stores each frame once (about 5.9x less memory than
+    SB3's ``DictReplayBuffer``); pass ``replay_buffer_class=DictReplayBuffer`` to opt out.
+    """
+
+    # The policies this engine's train() trains; everything else (the frame-once buffer, compile, the step intervals
+    # counted across calls) follows from it. Each method names its own.
+    engine_policy: ClassVar[type[SharedEncoderPolicy]] = SharedEncoderPolicy
+    policy: SharedEncoderPolicy  # type: ignore[assignment]
+    # Adam betas of the temperature: SAC-AE's (beta1 = 0.5).
+    temperature_betas: ClassVar[tuple[float, float]] = (0.5, 0.999)
+    # DrQ's K and M (its Algorithm 1): random-shifted copies of the next observation whose TD targets are averaged,
+    # and of the observation whose Q losses are averaged. 1 and 1 is SAC-AE's SAC.
+    target_augmentations: int = 1
+    q_augmentations: int = 1
+    # Which random shift a step draws first, the observation's or the next observation's: each method keeps the order
+    # its numbers were first computed in (MIB: the observation's; the baselines: the next observation's).
+    shift_observations_first: ClassVar[bool] = False
+    representation_optimizer: th.optim.Optimizer | None
+    # Views of the policy's parameters, rebuilt by _setup_model: what each optimizer steps and each EMA moves.
+    _q_params: list[th.Tensor]
+    _q_target_params: list[th.Tensor]
+    _encoder_params: list[th.Tensor]
+    _encoder_target_params: list[th.Tensor]
+    _critic_params: list[th.Tensor]
+    _actor_params: list[th.Tensor]
+    _representation_params: list[th.Tensor]
+
+    def __init__(
+        self,
+        policy: str | type[SACPolicy],
+        env: GymEnv | str,
+        learning_rate: float | Schedule = 1e-3,
+        buffer_size: int = 100_000,
+        learning_starts: int = 1000,
+        batch_size: int = 128,
+        tau: float = 0.01,
+        gamma: float = 0.99,
+        train_freq: int | tuple[int, str] = 1,
+        gradient_steps: int = 1,
+        action_noise: ActionNoise | None = None,
+        replay_buffer_class: type[ReplayBuffer] | None = None,
+        replay_buffer_kwargs: dict[str, Any] | None = None,
+        optimize_memory_usage: bool = False,
+        n_steps: int = 1,
+        ent_coef: str | float = "auto_0.1",
+        target_update_interval: int | None = None,
+        target_entropy: str | float = "auto",
+        use_sde: bool = False,
+        sde_sample_freq: int = -1,
+        use_sde_at_warmup: bool = False,
+        stats_window_size: int = 100,
+        tensorboard_log: str | None = None,
+        policy_kwargs: dict[str, Any] | None = None,
+        verbose: int = 0,
+        seed: int | None = None,
+        device: th.device | str = "auto",
+        encoder_tau: float = 0.05,
+        actor_update_interval: int = 2,
+        image_pad: int = 4,
+        compile: bool | dict[str, Any] = False,
+        _init_setup_model: bool = True,
+    ):
+        if not 0.0 < encoder_tau <= 1.0:
+            raise ValueError(f"encoder_tau must be in (0, 1], got {encoder_tau}.")
+        if image_pad < 0:
+            raise ValueError(f"image_pad must be >= 0 pixels, got {image_pad}.")
+        if actor_update_interval < 1 or (target_update_interval is not None and target_update_interval < 1):
+            raise ValueError("actor_update_interval and target_update_interval must be >= 1.")
+        self.encoder_tau = encoder_tau
+        self.actor_update_interval = actor_update_interval
+        self.image_pad = image_pad
+        self.compile = compile
+        self.representation_optimizer = None
+        self._compiled_update: Callable[..., tuple[th.Tensor, tuple[str, ...]]] | None = None  # built by train()
+        self._learning_rate: th.Tensor | None = None  # SB3's current learning rate, on the device, for the compiled step
+        self._compiled_adams: dict[str, compiling.CompiledAdam] = {}
+        self._scaled_keys: frozenset[str] | None = None  # the image keys _preprocess scales to [0, 1]
+        # Training metrics summed on the device between two log dumps (see _end_train).
+        self._metric_sums: dict[str, th.Tensor] = {}
+        self._metric_counts: dict[str, int] = {}
+        self._in_train = False
+        super().__init__(
+            policy,
+            env,
+            learning_rate=learning_rate,
+            buffer_size=buffer_size,
+            learning_starts=learning_starts,
+            batch_size=batch_size,
+            tau=tau,
+            gamma=gamma,
+            train_freq=train_freq,
+            gradient_steps=gradient_steps,
+            action_noise=action_noise,
+            replay_buffer_class=replay_buffer_class,
+            replay_buffer_kwargs=replay_buffer_kwargs,
+            optimize_memory_usage=optimize_memory_usage,
+            n_steps=n_steps,
+            ent_coef=ent_coef,
+            target_update_interval=1 if target_update_interval is None else target_update_interval,
+            target_entropy=target_entropy,
+            use_sde=use_sde,
+            sde_sample_freq=sde_sample_freq,
+            use_sde_at_warmup=use_sde_at_warmup,
+            stats_window_size=stats_window_size,
+            tensorboard_log=tensorboard_log,
+            policy_kwargs=policy_kwargs,
+            verbose=verbose,
+            seed=seed,
+            device=device,
+            _init_setup_model=False,
+        )
+        if target_update_interval is None:
+            self.target_update_interval = 2 if self._engine_trains else 1
+        elif not self._engine_trains and 0 < self.gradient_steps < target_update_interval:
+            warnings.warn(
+                f"target_update_interval={target_update_interval} with {self.policy_class.__name__}: SB3's train() counts "
+                f"it within each call of gradient_steps={self.gradient_steps}, so targets update at every call. "
+                "Raise gradient_steps, or use sb3-mib's policies, whose train() counts across calls.",
+                stacklevel=2,
+            )
+        if _init_setup_model:
+            self._setup_model()
+
+    @property
+    def _engine_trains(self) -> bool:
+        """Whether this engine's ``train()`` trains the policy (else SB3's SAC does)."""
+        return issubclass(self.policy_class, self.engine_policy)
+
+    # Set-up, and what a method adds to it.
+
+    def _choose_replay_buffer(self) -> None:
+        """Store each frame once (FrameStackReplayBuffer) when the env says how it stacks its frames."""
+        if self.replay_buffer_class is not None or self.env is None or not self._engine_trains:
+            return
+        # has_attr, not get_attr in a try: a SubprocVecEnv worker asked for a missing attribute dies (EOFError).
+        if not self.env.has_attr("frame_stack"):
+            return  # no stacking contract: SB3's DictReplayBuffer stores whole observations
+        frame_stacks = self.env.get_attr("frame_stack")
+        self.replay_buffer_class = FrameStackReplayBuffer
+        self.replay_buffer_kwargs = {"frame_stack": int(frame_stacks[0]), **self.replay_buffer_kwargs}
+
+    def _setup_model(self) -> None:
+        if self.compile and not self._engine_trains:
+            raise ValueError(
+                f"compile=True compiles {type(self).__name__}'s own gradient step, which trains "
+                f"{self.engine_policy.__name__}; with {self.policy_class.__name__} SB3's train() runs: pass compile=False."
+            )
+        self._compiled_update = None  # a loaded or re-set-up model compiles its own step again
+        self._compiled_adams = {}
+        self._choose_replay_buffer()
+        super()._setup_model()
+        if isinstance(self.observation_space, spaces.Dict):
+            self._scaled_keys = frozenset(
+                key
+                for key, space in self.observation_space.spaces.items()
+                if self.policy.normalize_images and is_image_space(space)
+            )
+        if not self._engine_trains:
+            return
+        if self.ent_coef_optimizer is not None and self.log_ent_coef is not None:
+            self.ent_coef_optimizer = th.optim.Adam([self.log_ent_coef], lr=self.lr_schedule(1), betas=self.temperature_betas)
+        policy = self.policy
+        self._q_params = [p for q in policy.critic.q_networks for p in q.parameters()]
+        self._q_target_params = [p for q in policy.critic_target.q_networks for p in q.parameters()]
+        self._encoder_params = [p for online, _ in policy.ema_pairs() for p in online.parameters()]
+        self._encoder_target_params = [p for _, target in policy.ema_pairs() for p in target.parameters()]
+        self._critic_params = [p for group in policy.critic.optimizer.param_groups for p in group["params"]]
+        self._actor_params = [p for group in policy.actor.optimizer.param_groups for p in group["params"]]
+        self.representation_optimizer = self._make_representation_optimizer()
+        optimizer = self.representation_optimizer
+        self._representation_params = [p for group in optimizer.param_groups for p in group["params"]] if optimizer else []
+
+    def _make_representation_optimizer(self) -> th.optim.Optimizer | None:
+        """The optimizer of the method's representation loss over ``policy.representation_parameters()``; None: the
+        method has none (the critic alone trains the encoder)."""
+        return None
+
+    # One gradient step.
+
+    def _representation_loss(
+        self,
+        features: th.Tensor,
+        actions: th.Tensor,
+        next_inputs: dict[str, th.Tensor],
+        next_target_features: th.Tensor,
+        metrics: dict[str, th.Tensor],
+    ) -> th.Tensor | None:
+        """The method's representation loss on one minibatch, minimised by ``representation_optimizer``; None: none.
+
+        :param features: the online encoder's features of the (first shifted copy of the) observations, with gradient
+        :param actions: the minibatch's actions
+        :param next_inputs: the K shifted, preprocessed copies of the next observations, stacked along the batch
+        :param next_target_features: the target encoder's features of ``next_inputs`` (no gradient)
+        :param metrics: where to put the loss's terms to log (name -> 0-d tensor)
+        """
+        return None
+
+    def _shifted_inputs(self, observations: dict[str, th.Tensor], copies: int = 1) -> dict[str, th.Tensor]:
+        """``copies`` independently random-shifted copies of the encoder's keys of the batch, stacked along the batch
+        axis, then preprocessed (only the encoder's keys: Non-Img must not pay for scaling images it never reads)."""
+        image_keys = self.policy.image_keys
+        stacked = {key: _repeat(observations[key], copies) for key in (*self.policy.vector_keys, *image_keys)}
+        for key in image_keys:
+            stacked[key] = random_shift(stacked[key], self.image_pad)
+        return self._preprocess(stacked)
+
+    def _preprocess(self, observations: dict[str, th.Tensor]) -> dict[str, th.Tensor]:
+        """SB3's ``preprocess_obs`` (float, images scaled to [0, 1]), with the keys to scale chosen once: its checks of
+        the spaces' bounds would otherwise run (and, compiled, break the graph) at every step."""
+        assert self._scaled_keys is not None
+        spaces_ = self.observation_space.spaces  # type: ignore[attr-defined]
+        inputs = {}
+        for key, value in observations.items():
+            if not isinstance(spaces_[key], spaces.Box):  # one-hot encodings: SB3's own
+                inputs[key] = preprocess_obs(value, spaces_[key], self.policy.normalize_images)
+            else:
+                inputs[key] = value.float() / 255.0 if key in self._scaled_keys else value.float()
+        return inputs  # type: ignore[return-value]
+
+    def _td_target(
+        self,
+        next_inputs: dict[str, th.Tensor],
+        next_target_features: th.Tensor,
+        rewards: th.Tensor,
+        dones: th.Tensor,
+        discounts: th.Tensor | float,
+        ent_coef: th.Tensor,
+    ) -> th.Tensor:
+        """The soft TD target ``r + gamma (1 - d) (min_j Q_target_j(s', a') - alpha log pi(a' | s'))``, ``a' ~ pi(s')``,
+        averaged over the K shifted copies in ``next_inputs`` (DrQ's y); ``[B, 1]``, no gradient."""
+        policy = self.policy
+        with th.no_grad():
+            next_actions, next_log_prob = policy.actor.action_log_prob_from_features(policy.actor_extractor(next_inputs))
+            next_q = policy.q_values(next_target_features, next_actions, target=True).min(dim=1, keepdim=True).values
+            next_v = (next_q - ent_coef * next_log_prob.reshape(-1, 1)).view(self.target_augmentations, -1, 1).mean(dim=0)
+            return rewards + (1 - dones) * discounts * next_v
+
+    def _update(self, data: DictReplayBufferSamples, update_actor: bool, update_targets: bool) -> dict[str, th.Tensor]:
+        """One gradient step (see the module docstring) on a sampled minibatch; returns its metrics (0-d tensors).
+
+        :param data: the minibatch, as the replay buffer returns it
+        :param update_actor: also step the actor and the temperature (every ``actor_update_interval`` steps)
+        :param update_targets: also move the target networks (every ``target_update_interval`` steps)
+        """
+        policy = self.policy
+        metrics: dict[str, th.Tensor] = {}
+        batch, n_q = data.actions.shape[0], self.q_augmentations
+        discounts = data.discounts if data.discounts is not None else self.gamma
+        ent_coef = th.exp(self.log_ent_coef.detach()) if self.log_ent_coef is not None else self.ent_coef_tensor
+        observations, next_observations = data.observations, data.next_observations
+        if self.shift_observations_first:
+            inputs = self._shifted_inputs(observations, n_q)  # type: ignore[arg-type]
+        next_inputs = self._shifted_inputs(next_observations, self.target_augmentations)  # type: ignore[arg-type]
+        with th.no_grad():  # the next observations go through the target encoder once, for the target and the loss
+            next_target_features = policy.target_encoder(next_inputs)
+        target_q = self._td_target(next_inputs, next_target_features, data.rewards, data.dones, discounts, ent_coef)
+        if not self.shift_observations_first:
+            inputs = self._shifted_inputs(observations, n_q)  # type: ignore[arg-type]
+
+        # The representation is computed once (Algorithm 1) and shared by the critic loss and the method's loss.
+        features = policy.encoder(inputs)
+        current_q = policy.q_values(features, _repeat(data.actions, n_q))
+        # SAC-AE's critic loss (the sum over the Q networks of their MSE), averaged over the M copies (DrQ).
+        critic_loss = (current_q - _repeat(target_q, n_q)).pow(2).mean(dim=0).sum()
+        metrics["critic_loss"] = critic_loss.detach()
+        first = features[:batch]  # the first shifted copy also feeds the representation loss and the actor
+        representation_loss = self._representation_loss(first, data.actions, next_inputs, next_target_features, metrics)
+        self._update_critic(critic_loss, representation_loss)
+
+        first_inputs = {key: value[:batch] for key, value in inputs.items()}
+        self._update_actor_and_targets(update_actor, update_targets, first, first_inputs, ent_coef, metrics)
+        return metrics
+
+    def _update_critic(self, critic_loss: th.Tensor, representation_loss: th.Tensor | None) -> None:
+        """Step the critic's optimizer on the critic loss and, when there is one, the representation optimizer on the
+        representation loss. Both gradients are taken from the same forward pass before either step, so each Adam gets
+        its own loss's gradient (CURL's and SAC-AE's separate encoder updates)."""
+        if representation_loss is None:
+            self._step("critic", th.autograd.grad(critic_loss, self._critic_params))
+            return
+        critic_grads = th.autograd.grad(critic_loss, self._critic_params, retain_graph=True)
+        representation_grads = th.autograd.grad(representation_loss, self._representation_params)
+        self._step("critic", critic_grads)
+        self._step("representation", representation_grads)
+
+    def _update_actor_and_targets(
+        self,
+        update_actor: bool,
+        update_targets: bool,
+        features: th.Tensor,
+        inputs: dict[str, th.Tensor],
+        ent_coef: th.Tensor,
+        metrics: dict[str, th.Tensor],
+    ) -> None:
+        """The actor and temperature step (``update_actor``) and the EMA of the Q networks and the encoders
+        (``update_targets``).
+
+        The Q networks judge the actor's actions on the critic's ``features``, detached; the actor reads the same
+        features (``actor_encoder="shared"``) or its own copy of the encoder on ``inputs``, whose conv trunks are
+        read detached (``"sac_ae"``). Either way no actor gradient reaches the critic's encoder.
+        """
+        if update_actor:
+            q_features = features.detach()
+            shared = self.policy.actor_encoder == "shared"
+            actor_features = q_features if shared else self.policy.actor_extractor(inputs)
+            self._update_actor_and_temperature(actor_features, q_features, ent_coef, metrics)
+        if update_targets:
+            with th.no_grad():  # target <- target + tau (online - target): one fused kernel per list, no Python loop
+                th._foreach_lerp_(self._q_target_params, self._q_params, self.tau)
+                th._foreach_lerp_(self._encoder_target_params, self._encoder_params, self.encoder_tau)
+
+    def _update_actor_and_temperature(
+        self, actor_features: th.Tensor, q_features: th.Tensor, ent_coef: th.Tensor, metrics: dict[str, th.Tensor]
+    ) -> None:
+        policy = self.policy
+        actions_pi, log_prob = policy.actor.action_log_prob_from_features(actor_features)
+        log_prob = log_prob.reshape(-1, 1)
+        min_q_pi = policy.q_values(q_features, actions_pi).min(dim=1, keepdim=True).values
+        actor_loss = (ent_coef * log_prob - min_q_pi).mean()
+        self._step("actor", th.autograd.grad(actor_loss, self._actor_params))
+        metrics["actor_loss"] = actor_loss.detach()
+        metrics["ent_coef"] = ent_coef.reshape(())
+        if self.ent_coef_optimizer is not None and self.log_ent_coef is not None:
+            assert isinstance(self.target_entropy, float)
+            ent_coef_loss = -(self.log_ent_coef * (log_prob.detach() + self.target_entropy)).mean()
+            self._step("temperature", th.autograd.grad(ent_coef_loss, [self.log_ent_coef]))
+            metrics["ent_coef_loss"] = ent_coef_loss.detach()
+
+    def _step(self, role: str, grads: Sequence[th.Tensor]) -> None:
+        """One step of the optimizer of ``role`` (a key of :meth:`_optimizers`) with these gradients of its parameters:
+        ``optimizer.step()``, or under ``compile=True`` the same Adam update inside the graph (``CompiledAdam``).
+
+        The actor, the critic and the temperature follow SB3's ``learning_rate`` schedule; the representation
+        optimizer keeps its own constant rate.
+        """
+        if th.compiler.is_compiling():
+            self._compiled_adams[role].step(grads, None if role == "representation" else self._learning_rate)
+            return
+        optimizer = self._optimizers()[role]
+        for param, grad in zip([p for group in optimizer.param_groups for p in group["params"]], grads, strict=True):
+            param.grad = grad
+        optimizer.step()
+
+    def _optimizers(self) -> dict[str, th.optim.Optimizer]:
+        """Every optimizer a gradient step steps, by role: critic, actor, temperature, representation."""
+        optimizers = {"critic": self.policy.critic.optimizer, "actor": self.policy.actor.optimizer}
+        if self.ent_coef_optimizer is not None:
+            optimizers["temperature"] = self.ent_coef_optimizer
+        if self.representation_optimizer is not None:
+            optimizers["representation"] = self.representation_optimizer
+        return optimizers
+
+    # The train loop: eager or compiled steps, metrics kept on the device.
+
+    def train(self, gradient_steps: int, batch_size: int = 64) -> None:
+        if not self._engine_trains:
+            return super().train(gradient_steps, batch_size)  # SB3's own update for SB3's policies
+        metrics = self._begin_train()
+        for gradient_step in range(gradient_steps):
+            step = self._n_updates + gradient_step
+            update_actor, update_targets = step % self.actor_update_interval == 0, step % self.target_update_interval == 0
+            for name, value in self._gradient_step(batch_size, update_actor, update_targets).items():
+                metrics[name].append(value)
+        self._end_train(gradient_steps, metrics)
+
+    def _begin_train(self) -> dict[str, list[th.Tensor]]:
+        """Training mode and SB3's learning-rate schedule (actor, critic, temperature); returns the metric store."""
+        self._in_train = True  # SB3's code below reads the logger: that must not read the pending metrics
+        self.policy.set_training_mode(True)
+        optimizers: list[th.optim.Optimizer] = [self.policy.actor.optimizer, self.policy.critic.optimizer]
+        if self.ent_coef_optimizer is not None:
+            optimizers.append(self.ent_coef_optimizer)
+        self._update_learning_rate(optimizers)
+        if self.compile:
+            self._prepare_compiled_update()
+            assert self._learning_rate is not None
+            self._learning_rate.fill_(self.lr_schedule(self._current_progress_remaining))  # no recompilation, no sync
+        return defaultdict(list)
+
+    def _gradient_step(self, batch_size: int, update_actor: bool, update_targets: bool) -> dict[str, th.Tensor]:
+        """Sample a minibatch and run :meth:`_update` on it, eager or compiled (``compile=True``).
+
+        A buffer whose frames live on the device draws the minibatch inside the step, and so inside its compiled
+        graph (``FrameStackReplayBuffer.draw``); any other buffer samples on the host first.
+        """
+        buffer = self.replay_buffer
+        data: DictReplayBufferSamples | None = None
+        if isinstance(buffer, FrameStackReplayBuffer) and buffer.storage == "device":
+            if self._vec_normalize_env is not None:
+                raise ValueError("A replay buffer on the device cannot apply VecNormalize: use storage='host'.")
+            buffer._mirror()  # built here if missing (after a reset or a load), never inside the graph
+        else:
+            data = buffer.sample(batch_size, env=self._vec_normalize_env)  # type: ignore[union-attr, assignment]
+        if self._compiled_update is None:
+            return self._sampled_update(data, batch_size, update_actor, update_targets)
+        values, names = self._compiled_update(data, batch_size, update_actor, update_targets)
+        if self.device.type == "cuda":
+            values = values.clone()  # the next CUDA-graph replay overwrites its outputs
+        return dict(zip(names, values, strict=True))
+
+    def _sampled_update(
+        self, data: DictReplayBufferSamples | None, batch_size: int, update_actor: bool, update_targets: bool
+    ) -> dict[str, th.Tensor]:
+        if data is None:
+            assert isinstance(self.replay_buffer, FrameStackReplayBuffer)
+            data = self.replay_buffer.draw(batch_size)
+        return self._update(data, update_actor, update_targets)
+
+    def _stacked_update(
+        self, data: DictReplayBufferSamples | None, batch_size: int, update_actor: bool, update_targets: bool
+    ) -> tuple[th.Tensor, tuple[str, ...]]:
+        # What gets compiled: the metrics leave the graph as one tensor (one output to copy out of a CUDA graph).
+        metrics = self._sampled_update(data, batch_size, update_actor, update_targets)
+        return th.stack([value.float().reshape(()) for value in metrics.values()]), tuple(metrics)
+
+    def _prepare_compiled_update(self) -> None:
+        """Compile the gradient step on first use, and again when an optimizer's state was replaced (a load)."""
+        if self._compiled_update is not None and all(adam.is_current() for adam in self._compiled_adams.values()):
+            return
+        capturable = self.device.type == "cuda"
+        self._compiled_adams = {role: compiling.CompiledAdam(opt, capturable) for role, opt in self._optimizers().items()}
+        self._learning_rate = th.zeros((), device=self.device)
+        th._dynamo.mark_static_address(self._learning_rate)
+        options = self.compile if isinstance(self.compile, dict) else None
+        self._compiled_update = compiling.compile_step(self._stacked_update, self.device, options)
+
+    def _end_train(self, gradient_steps: int, metrics: dict[str, list[th.Tensor]]) -> None:
+        """Count the updates and add the metrics to running sums kept on the device: no gradient step waits for it.
+
+        The sums are recorded in SB3's logger (as means, one device-to-host transfer for all of them) when the logger
+        is next used: when SB3 dumps its logs, when an evaluation callback logs, or when a user reads
+        ``model.logger.name_to_value``. ``train/<name>`` is then the mean over every gradient step since.
+        """
+        self._n_updates += gradient_steps
+        self._logger.record("train/n_updates", self._n_updates, exclude="tensorboard")
+        for name, values in metrics.items():
+            self._metric_sums[name] = self._metric_sums.get(name, 0) + th.stack(values).float().sum()
+            self._metric_counts[name] = self._metric_counts.get(name, 0) + len(values)
+        self._in_train = False
+
+    def _record_metrics(self) -> None:
+        """Record the means of the pending metric sums in SB3's logger (one transfer) and start new sums."""
+        if not self._metric_sums:
+            return
+        names = list(self._metric_sums)
+        means = th.stack([self._metric_sums[name] / self._metric_counts[name] for name in names]).cpu().numpy()
+        self._metric_sums, self._metric_counts = {}, {}
+        for name, value in zip(names, means, strict=True):
+            self._logger.record(f"train/{name}", float(value))
+
+    @property
+    def logger(self) -> Logger:
+        """SB3's logger, holding the training metrics still pending on the device (recorded on this access, except
+        from inside ``train()``, where reading them would make every gradient step wait for the device)."""
+        if not self._in_train:
+            self._record_metrics()
+        return self._logger
+
+    def learn(
+        self: SelfSharedEncoderSAC,
+        total_timesteps: int,
+        callback: MaybeCallback = None,
+        log_interval: int = 4,
+        tb_log_name: str = "SAC",
+        reset_num_timesteps: bool = True,
+        progress_bar: bool = False,
+    ) -> SelfSharedEncoderSAC:
+        return super().learn(
+            total_timesteps=total_timesteps,
+            callback=callback,
+            log_interval=log_interval,
+            tb_log_name=tb_log_name,
+            reset_num_timesteps=reset_num_timesteps,
+            progress_bar=progress_bar,
+        )
+
+    # Save and load.
+
+    def _excluded_save_params(self) -> list[str]:
+        # The parameter lists are views of the policy, rebuilt by _setup_model.
+        derived = ["_q_params", "_q_target_params", "_encoder_params", "_encoder_target_params", "_critic_params"]
+        derived += ["_actor_params", "_representation_params"]
+        metrics = ["_metric_sums", "_metric_counts", "_in_train"]
+        # compile is a choice of this process (SAC.load(path, compile=True)), not a property of the weights.
+        compiled = ["compile", "_compiled_update", "_compiled_adams", "_learning_rate", "_scaled_keys"]
+        return [*super()._excluded_save_params(), *derived, *metrics, *compiled]
+
+    def _get_torch_save_params(self) -> tuple[list[str], list[str]]:
+        state_dicts, variables = super()._get_torch_save_params()
+        if self.representation_optimizer is not None:
+            state_dicts.append("representation_optimizer")
+        return state_dicts, variables
+
+    def set_parameters(
+        self, load_path_or_dict: str | TensorDict, exact_match: bool = True, device: th.device | str = "auto"
+    ) -> None:
+        """SB3's ``set_parameters``; files saved before the engine named its representation optimizer
+        (``mib_optimizer``, ``auxiliary_optimizer``) load into ``representation_optimizer``."""
+        if isinstance(load_path_or_dict, dict):
+            params = dict(load_path_or_dict)
+        else:
+            _, params, _ = load_from_zip_file(load_path_or_dict, device=device, load_data=False)
+        for old_name in _OLD_OPTIMIZER_NAMES:
+            if old_name in params:
+                state = params.pop(old_name)
+                if self.representation_optimizer is not None:  # MIB's Non-Loss saved an Adam that never stepped
+                    params["representation_optimizer"] = state
+        super().set_parameters(params, exact_match=exact_match, device=device)
