@@ -29,3 +29,16 @@ def register_envs() -> None:
         if env_id in gym.registry:
             continue
         gym.register(id=env_id, entry_point="sb3_mib.envs.egocentric:make_env", kwargs={"task": task})
+
+
+def default_action_repeat(env_id: str) -> int:
+    """The task's default action repeat (the paper's), or 1 for an env that is not one of sb3-mib's.
+
+    :param env_id: a registered env id.
+    """
+    task = gym.spec(env_id).kwargs.get("task")
+    if not env_id.startswith(f"{NAMESPACE}/") or task is None:
+        return 1
+    from sb3_mib.envs.egocentric import TASKS  # mujoco and dm_control: only when asked
+
+    return TASKS[task].action_repeat

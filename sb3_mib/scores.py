@@ -1,0 +1,157 @@
+"""A grid's run results as per-seed scores and curves, and their estimates: the numbers behind its reports.
+
+A run result is the dict :func:`sb3_mib.grid.run_one` returns and the grid writes as ``per_run/.../seed_<s>.json``:
+``spec`` (method, task, seed, ...), ``env_steps`` and ``returns`` (each evaluation's episode returns) and, once
+evaluated zero-shot, ``zero_shot.returns`` (condition -> episode returns). A seed's score is the mean return of its
+episodes. The estimates are :func:`sb3_mib.statistics.summarize`'s; :mod:`sb3_mib.tables` and
+:mod:`sb3_mib.plots` draw them.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from typing import Any
+
+import numpy as np
+
+from sb3_mib.conditions import CLEAN, noise_condition_name
+from sb3_mib.statistics import Curve, Estimate, relative_returns, summarize
+
+Summary = dict[str, dict[str, Estimate]]
+"""task -> method -> estimate."""
+
+
+def final_scores(results: Sequence[dict[str, Any]]) -> dict[str, dict[str, list[float]]]:
+    """task -> method -> each seed's final score (the mean return of its last evaluation), in seed order.
+
+    :param results: run results
+    """
+    scores: dict[str, dict[str, list[tuple[int, float]]]] = {}
+    for result in results:
+        spec = result["spec"]
+        scores.setdefault(spec["task"], {}).setdefault(spec["method"], []).append(
+            (spec["seed"], float(np.mean(result["returns"][-1])))
+        )
+    return {task: {m: [s for _, s in sorted(runs)] for m, runs in by_method.items()} for task, by_method in scores.items()}
+
+
+def final_summary(results: Sequence[dict[str, Any]], reps: int = 2000) -> Summary:
+    """task -> method -> the estimate of the final scores across seeds (the paper's table and its IQMs).
+
+    :param results: run results
+    :param reps: bootstrap resamples of the IQM's interval
+    """
+    return {
+        task: {method: summarize(seeds, reps=reps) for method, seeds in by_method.items()}
+        for task, by_method in final_scores(results).items()
+    }
+
+
+def all_tasks_summary(results: Sequence[dict[str, Any]], methods: Sequence[str], reps: int = 2000) -> dict[str, Estimate]:
+    """method -> the estimate of its final scores over every task of the grid (rliable's aggregate).
+
+    Each method's runs of every task are one ``(seeds, tasks)`` matrix, resampled within each task. A method is
+    left out when the grid has one task, or when its tasks or seed counts differ from the grid's.
+
+    :param results: run results
+    :param methods: the methods to estimate
+    :param reps: bootstrap resamples of the IQM's interval
+    """
+    scores = final_scores(results)
+    if len(scores) < 2:
+        return {}
+    pooled = {}
+    for method in methods:
+        columns = [by_method.get(method) for by_method in scores.values()]
+        if all(c is not None for c in columns) and len({len(c) for c in columns if c is not None}) == 1:
+            pooled[method] = summarize(np.asarray(columns, dtype=np.float64).T, reps=reps)
+    return pooled
+
+
+def zero_shot_scores(results: Sequence[dict[str, Any]]) -> dict[str, dict[str, dict[str, list[float]]]]:
+    """task -> method -> condition -> each seed's score (its mean zero-shot return), in seed order.
+
+    Runs without zero-shot results are left out.
+
+    :param results: run results
+    """
+    scores: dict[str, dict[str, dict[str, list[tuple[int, float]]]]] = {}
+    for result in results:
+        if "zero_shot" not in result:
+            continue
+        spec = result["spec"]
+        by_condition = scores.setdefault(spec["task"], {}).setdefault(spec["method"], {})
+        for condition, returns in result["zero_shot"]["returns"].items():
+            by_condition.setdefault(condition, []).append((spec["seed"], float(np.mean(returns))))
+    return {
+        task: {m: {c: [s for _, s in sorted(runs)] for c, runs in by_c.items()} for m, by_c in by_method.items()}
+        for task, by_method in scores.items()
+    }
+
+
+def robustness_summary(
+    results: Sequence[dict[str, Any]], methods: Sequence[str], conditions: Sequence[str], reps: int = 2000
+) -> dict[str, dict[str, dict[str, Estimate]]]:
+    """task -> method -> condition -> estimate across seeds, for the reports (the paper's Tables 2 and 3).
+
+    Each perturbed condition's estimate also has ``relative``, the estimate of :func:`relative_returns` against the
+    clean condition (a seed whose clean score is not positive has no ratio: ``n`` counts the others).
+
+    :param results: run results
+    :param methods: the methods to report, in order (those without zero-shot results are left out)
+    :param conditions: condition names, :data:`sb3_mib.conditions.CLEAN` first
+    :param reps: bootstrap resamples of the IQM's interval
+    """
+    summary: dict[str, dict[str, dict[str, Estimate]]] = {}
+    for task, by_method in zero_shot_scores(results).items():
+        for method in methods:
+            if method not in by_method:
+                continue
+            scores = by_method[method]
+            cells = summary.setdefault(task, {}).setdefault(method, {})
+            for condition in conditions:
+                cells[condition] = summarize(scores[condition], reps)
+                if condition != CLEAN:
+                    cells[condition]["relative"] = summarize(relative_returns(scores[condition], scores[CLEAN]), reps)
+    return summary
+
+
+def learning_curves(results: Sequence[dict[str, Any]]) -> dict[str, dict[str, list[Curve]]]:
+    """task -> method -> each seed's learning curve: environment steps and the mean return of each evaluation.
+
+    :param results: run results
+    """
+    by_task: dict[str, dict[str, list[Curve]]] = {}
+    for result in results:
+        curve = (np.asarray(result["env_steps"], dtype=np.float64), np.asarray(result["returns"]).mean(axis=1))
+        by_task.setdefault(result["spec"]["task"], {}).setdefault(result["spec"]["method"], []).append(curve)
+    return by_task
+
+
+def noise_sweep_curves(
+    results: Sequence[dict[str, Any]], methods: Sequence[str], noise_stds: Sequence[float]
+) -> dict[str, dict[str, dict[str, list[Curve]]]]:
+    """task -> panel -> method -> each seed's zero-shot score against the white-noise level (0: clean).
+
+    The panels are ``"return"`` and ``"relative return (perturbed / clean)"`` (each seed's perturbed score over its
+    clean score).
+
+    :param results: run results with zero-shot results at every level of ``noise_stds``
+    :param methods: the methods to draw, in order
+    :param noise_stds: the white-noise levels
+    """
+    sigmas = np.asarray([0.0, *noise_stds])
+    names = [CLEAN, *(noise_condition_name(std) for std in noise_stds)]
+    curves: dict[str, dict[str, dict[str, list[Curve]]]] = {}
+    for task, by_method in zero_shot_scores(results).items():
+        absolute: dict[str, list[Curve]] = {}
+        relative: dict[str, list[Curve]] = {}
+        for method in methods:
+            if method not in by_method:
+                continue
+            scores = np.asarray([by_method[method][name] for name in names])  # (levels, seeds)
+            absolute[method] = [(sigmas, column) for column in scores.T]
+            ratios = np.asarray([relative_returns(row, scores[0]) for row in scores])
+            relative[method] = [(sigmas, column) for column in ratios.T]
+        curves[task] = {"return": absolute, "relative return (perturbed / clean)": relative}
+    return curves
