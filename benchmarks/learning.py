@@ -52,21 +52,15 @@ from pathlib import Path
 from typing import Any
 
 from sb3_mib.baselines.registry import CONTENDERS
-from sb3_mib.evaluate import CLEAN, NATURAL_BACKGROUNDS, env_folder_name, parse_key_values
-from sb3_mib.grid import (
-    RunSpec,
-    ZeroShot,
-    condition_label,
-    final_scores,
-    iqm_table,
-    paper_table,
-    plot_curves,
-    plot_robustness,
-    random_policy_returns,
-    robustness_summary,
-    robustness_table,
-    run_grid,
-)
+from sb3_mib.cli import parse_key_values
+from sb3_mib.conditions import CLEAN, NATURAL_BACKGROUNDS, condition_label
+from sb3_mib.grid import RunSpec, ZeroShot, run_grid
+from sb3_mib.reports import plot_curves, plot_robustness
+from sb3_mib.rollouts import random_policy_returns
+from sb3_mib.scores import all_tasks_summary, final_scores, final_summary, robustness_summary
+from sb3_mib.statistics import summarize
+from sb3_mib.tables import iqm_table, paper_table, robustness_table
+from sb3_mib.zoo_runs import env_folder_name
 
 HURDLE_TASKS = (
     "sb3_mib/HurdleWalkerWalk-v0",
@@ -341,8 +335,9 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
     random_returns = {task: random_reference(out, spec) for task, spec in {s.task: s for s in specs}.items()}
 
     command = shlex.join(["python", "benchmarks/learning.py", *(sys.argv[1:] if argv is None else argv)])
-    table = paper_table(results, methods, random_returns)
-    iqm = iqm_table(results, methods)
+    finals = final_summary(results)
+    table = paper_table(finals, methods, {task: summarize(returns) for task, returns in random_returns.items()})
+    iqm = iqm_table(finals, methods, all_tasks_summary(results, methods))
     curves = plot_curves(results, methods, out, "curves", args.profile, random_returns)
     seeds_per_cell = min(len(seeds) for by_method in final_scores(results).values() for seeds in by_method.values())
     few_seeds = ""

@@ -1,4 +1,5 @@
-"""Training callbacks: periodic robustness evaluation (clean, proprio white noise, natural backgrounds).
+"""Training callbacks: periodic robustness evaluation (clean, proprio white noise, natural backgrounds), a CSV
+log, resumable checkpoints for rl-zoo3, and the grid's evaluation from step 0 and per-run checkpoints.
 
 :class:`RobustnessEvalCallback` is SB3's ``EvalCallback`` idea for several conditions at once: every
 ``eval_freq`` steps it runs ``evaluate_policy`` on one eval env per condition, built with ``gym.make``
@@ -8,22 +9,28 @@ and logs ``eval/<condition>/mean_reward``, ``std_reward`` and ``mean_ep_length``
 it in Python (``model.learn(callback=RobustnessEvalCallback(...))``) or from rl-zoo3's YAML/``-params``::
 
     -params callback:"[{'sb3_mib.callbacks.RobustnessEvalCallback': dict(eval_freq=10000, n_eval_episodes=5)}]"
+
+:class:`EvalFromStart` and :class:`RunCheckpoint` are what :func:`sb3_mib.grid.run_one` trains a grid's run with.
 """
 
 from __future__ import annotations
 
+import json
 import os
+import shutil
+import time
 from collections.abc import Sequence
+from pathlib import Path
 from typing import Any
 
 import gymnasium as gym
 import numpy as np
-from stable_baselines3.common.callbacks import BaseCallback, CheckpointCallback
+from stable_baselines3.common.callbacks import BaseCallback, CheckpointCallback, EvalCallback
 from stable_baselines3.common.env_util import make_vec_env
-from stable_baselines3.common.evaluation import evaluate_policy
 from stable_baselines3.common.vec_env import VecEnv, sync_envs_normalization
 
-from sb3_mib.evaluate import Condition, make_conditions
+from sb3_mib.conditions import Condition, make_conditions
+from sb3_mib.rollouts import evaluate_conditions
 
 # make_vec_env adds these itself; they are not options of the training env to copy.
 _NOT_ENV_OPTIONS = ("render_mode",)
@@ -46,7 +53,7 @@ class RobustnessEvalCallback(BaseCallback):
 
     :param eval_freq: evaluate every this many calls of the callback (agent steps per training env).
     :param n_eval_episodes: episodes per condition and evaluation.
-    :param conditions: the conditions, as :class:`~sb3_mib.evaluate.Condition` objects or a dict name ->
+    :param conditions: the conditions, as :class:`~sb3_mib.conditions.Condition` objects or a dict name ->
         extra ``gym.make`` options; None: clean, white noise at ``noise_stds`` and ``background``.
     :param noise_stds: white-noise standard deviations when ``conditions`` is None (the paper gives none; 0.1 here).
     :param background: video folder or ``"noise"`` (offline source) for the natural-backgrounds condition
@@ -140,18 +147,15 @@ class RobustnessEvalCallback(BaseCallback):
 
         :return: condition name -> mean return.
         """
-        for name, env in self.eval_envs.items():
+        for env in self.eval_envs.values():
             # Observation-normalisation statistics (if any) follow the training env's.
             sync_envs_normalization(self.training_env, env)
-            returns, lengths = evaluate_policy(
-                self.model,
-                env,
-                n_eval_episodes=self.n_eval_episodes,
-                deterministic=self.deterministic,
-                return_episode_rewards=True,
-            )
+        episodes = evaluate_conditions(
+            self.model, self.conditions, self.n_eval_episodes, envs=self.eval_envs, deterministic=self.deterministic
+        )
+        for name, (returns, lengths) in episodes.items():
             mean_reward, std_reward = float(np.mean(returns)), float(np.std(returns))
-            self.results[name].append(list(map(float, returns)))  # type: ignore[arg-type]
+            self.results[name].append(returns)
             self.last_mean_rewards[name] = mean_reward
             self.logger.record(f"eval/{name}/mean_reward", mean_reward)
             self.logger.record(f"eval/{name}/std_reward", std_reward)
@@ -263,3 +267,116 @@ class ResumableCheckpointCallback(CheckpointCallback):
             if self.verbose >= 1:
                 print(f"Saving replay buffer to {path}")
         return result
+
+
+class EvalFromStart(EvalCallback):
+    """SB3's EvalCallback (deterministic, quiet) that also evaluates the untrained policy: curves start at step 0.
+
+    :param eval_env: the evaluation env
+    :param history: ``(timesteps, results)`` of a resumed run's earlier evaluations; the start is not evaluated again
+    :param kwargs: EvalCallback's other arguments
+    """
+
+    def __init__(self, eval_env: Any, history: tuple[list[int], list[list[float]]] | None = None, **kwargs: Any):
+        super().__init__(eval_env, deterministic=True, verbose=0, warn=False, **kwargs)
+        self.resumed = history is not None
+        if history is not None:
+            self.evaluations_timesteps, self.evaluations_results = list(history[0]), [list(r) for r in history[1]]
+
+    def _on_training_start(self) -> None:
+        super()._on_training_start()
+        if not self.resumed:
+            self._on_step()  # n_calls is still 0, so EvalCallback's period test passes
+
+
+class RunCheckpoint(BaseCallback):
+    """After each evaluation (as EvalCallback's ``callback_after_eval``): the model, its replay buffer and the
+    evaluations so far, so that :func:`sb3_mib.grid.run_one` resumes an interrupted run from there.
+
+    A checkpoint is a folder ``<folder>/current`` holding the model, the buffer and ``state.json`` (the run's
+    identity, the agent steps, the evaluations, the training time). A new one is written whole into ``next/`` and
+    then swapped in, so an interruption at any moment leaves a complete checkpoint (``current/``, or mid-swap
+    ``next/`` or ``previous/``), which :meth:`latest` finds. The transition of the step being checkpointed is lost
+    (SB3 stores it after the callbacks). Random-number states are not saved: a resumed run continues from the
+    checkpoint, not bit for bit as the uninterrupted run would have.
+
+    :param folder: the run's checkpoint folder
+    :param identity: what makes the run the run (:meth:`sb3_mib.grid.RunSpec.identity`), recorded as ``spec``
+    :param seconds_before: training time of the earlier segments of the run
+    :param started: Unix time the run's first segment started
+    """
+
+    MODEL, BUFFER, STATE = "model.zip", "replay_buffer.pkl", "state.json"
+
+    def __init__(self, folder: Path, identity: dict[str, Any], seconds_before: float = 0.0, started: float | None = None):
+        super().__init__()
+        self.folder, self.identity, self.seconds_before = folder, identity, seconds_before
+        self.segment_start, self.started = time.perf_counter(), time.time() if started is None else started
+
+    def seconds(self) -> float:
+        """Training time of the whole run so far, resumed segments included."""
+        return self.seconds_before + time.perf_counter() - self.segment_start
+
+    @classmethod
+    def _complete(cls, path: Path) -> bool:
+        return all((path / name).is_file() for name in (cls.MODEL, cls.BUFFER, cls.STATE))
+
+    @classmethod
+    def latest(cls, folder: Path) -> tuple[Path, dict[str, Any]] | None:
+        """The newest complete checkpoint in ``folder`` (``current/``, or ``next/`` or ``previous/`` after a crash
+        mid-swap) and its state, or None.
+
+        :param folder: the run's checkpoint folder
+        """
+        found = [folder / name for name in ("current", "next", "previous") if cls._complete(folder / name)]
+        states = [(json.loads((path / cls.STATE).read_text()), path) for path in found]
+        if not states:
+            return None
+        state, path = max(states, key=lambda item: item[0]["agent_steps"])
+        return path, state
+
+    @classmethod
+    def settle(cls, folder: Path, path: Path) -> Path:
+        """Make the checkpoint at ``path`` (from :meth:`latest`) the folder's ``current/`` one, finishing a swap
+        that a crash interrupted; returns its path.
+
+        :param folder: the run's checkpoint folder
+        :param path: the checkpoint :meth:`latest` found
+        """
+        if path.name == "next":
+            cls._swap_in(folder)
+        elif path.name == "previous":
+            shutil.rmtree(folder / "current", ignore_errors=True)
+            os.replace(path, folder / "current")
+        return folder / "current"
+
+    @classmethod
+    def _swap_in(cls, folder: Path) -> None:
+        # At every moment one complete checkpoint exists: next/ is whole before current/ moves aside.
+        staged, current, previous = folder / "next", folder / "current", folder / "previous"
+        if cls._complete(current):
+            shutil.rmtree(previous, ignore_errors=True)
+            os.replace(current, previous)
+        os.replace(staged, current)
+        shutil.rmtree(previous, ignore_errors=True)
+
+    def _on_step(self) -> bool:
+        evaluations = self.parent
+        if self.num_timesteps == 0 or evaluations is None:
+            return True  # nothing to resume from before the first gradient step
+        staged = self.folder / "next"
+        shutil.rmtree(staged, ignore_errors=True)
+        staged.mkdir(parents=True)
+        self.model.save(staged / self.MODEL)
+        self.model.save_replay_buffer(staged / self.BUFFER)  # type: ignore[attr-defined]
+        state = {
+            "spec": self.identity,
+            "agent_steps": int(self.num_timesteps),
+            "timesteps": [int(t) for t in evaluations.evaluations_timesteps],  # type: ignore[attr-defined]
+            "results": [[float(r) for r in rs] for rs in evaluations.evaluations_results],  # type: ignore[attr-defined]
+            "seconds": self.seconds(),
+            "started": self.started,
+        }
+        (staged / self.STATE).write_text(json.dumps(state))  # last: it is what makes next/ complete
+        self._swap_in(self.folder)
+        return True

@@ -17,8 +17,11 @@ cluster needs no shared file system (checkpoints, off by default there, do need 
 
 Every finished run is also evaluated zero-shot (:class:`ZeroShot`, the paper's robustness tests) on its final
 model, which is kept beside its result (``seed_<s>.zip``): a grid that asks for zero-shot results a run lacks
-evaluates that run's saved model, without retraining it. :func:`robustness_summary`, :func:`robustness_table` and
-:func:`plot_robustness` give the paper's Tables 2 and 3 and the return against the noise level.
+evaluates that run's saved model, without retraining it.
+
+The results become reports below the grid: :mod:`sb3_mib.scores` (per-seed scores and their estimates),
+:mod:`sb3_mib.tables` (the paper's Tables 1 to 3 and IQM tables) and :mod:`sb3_mib.reports` (learning curves and
+the return against the noise level).
 """
 
 from __future__ import annotations
@@ -27,8 +30,6 @@ import dataclasses
 import io
 import json
 import logging
-import math
-import os
 import shutil
 import tempfile
 import time
@@ -38,21 +39,12 @@ from typing import Any
 
 import numpy as np
 import torch as th
-from stable_baselines3.common.callbacks import BaseCallback, EvalCallback
 
-from sb3_mib.evaluate import (
-    CLEAN,
-    Condition,
-    _fmt,
-    env_folder_name,
-    evaluate_model,
-    interquartile_mean,
-    load_for_evaluation,
-    make_conditions,
-    noise_condition_name,
-    stratified_bootstrap_ci,
-    summarize,
-)
+from sb3_mib.callbacks import EvalFromStart, RunCheckpoint
+from sb3_mib.conditions import Condition, make_conditions, noise_condition_name
+from sb3_mib.envs.registration import default_action_repeat
+from sb3_mib.rollouts import evaluate_conditions, load_for_evaluation
+from sb3_mib.zoo_runs import env_folder_name
 
 
 @dataclasses.dataclass
@@ -83,8 +75,6 @@ class RunSpec:
     @property
     def action_repeat(self) -> int:
         """Environment steps per agent step."""
-        from sb3_mib.plots import default_action_repeat
-
         return int(self.env_kwargs.get("action_repeat") or default_action_repeat(self.task))
 
     @property
@@ -157,7 +147,7 @@ class ZeroShot:
         self.conditions()
 
     def conditions(self) -> list[Condition]:
-        """Clean, white noise at each level, natural backgrounds (:func:`sb3_mib.evaluate.make_conditions`)."""
+        """Clean, white noise at each level, natural backgrounds (:func:`sb3_mib.conditions.make_conditions`)."""
         return make_conditions(self.noise_stds, self.background)
 
     def key(self) -> dict[str, Any]:
@@ -176,127 +166,28 @@ class ZeroShot:
 def zero_shot_returns(model: Any, spec: RunSpec, zero_shot: ZeroShot) -> dict[str, Any]:
     """Evaluate ``model`` (the run's final model) under every zero-shot condition.
 
+    :param model: the run's final model
+    :param spec: the run (its task and env options)
+    :param zero_shot: the settings
     :return: ``key`` (:meth:`ZeroShot.key`), ``returns`` (condition -> the episodes' returns) and ``seconds``
     """
     start = time.perf_counter()
-    returns = {}
-    for condition in zero_shot.conditions():
-        env_kwargs = {**spec.env_kwargs, **condition.env_kwargs}
-        returns[condition.name] = evaluate_model(model, spec.task, env_kwargs, zero_shot.episodes, zero_shot.seed)[0]
+    episodes = evaluate_conditions(
+        model, zero_shot.conditions(), zero_shot.episodes, spec.task, spec.env_kwargs, zero_shot.seed
+    )
+    returns = {name: episode_returns for name, (episode_returns, _) in episodes.items()}
     return {"key": zero_shot.key(), "returns": returns, "seconds": time.perf_counter() - start}
 
 
 def load_final_model(spec: RunSpec, path: Path) -> Any:
-    """Load a run's saved final model for evaluation (no env, a 1-transition replay buffer)."""
+    """Load a run's saved final model for evaluation (no env, a 1-transition replay buffer).
+
+    :param spec: the run (its method names the class)
+    :param path: the ``.zip`` file
+    """
     from sb3_mib.baselines.registry import CONTENDERS
 
     return load_for_evaluation(CONTENDERS[spec.method].algorithm, path, spec.device)
-
-
-class EvalFromStart(EvalCallback):
-    """SB3's EvalCallback (deterministic, quiet) that also evaluates the untrained policy: curves start at step 0.
-
-    :param eval_env: the evaluation env
-    :param history: ``(timesteps, results)`` of a resumed run's earlier evaluations; the start is not evaluated again
-    :param kwargs: EvalCallback's other arguments
-    """
-
-    def __init__(self, eval_env: Any, history: tuple[list[int], list[list[float]]] | None = None, **kwargs: Any):
-        super().__init__(eval_env, deterministic=True, verbose=0, warn=False, **kwargs)
-        self.resumed = history is not None
-        if history is not None:
-            self.evaluations_timesteps, self.evaluations_results = list(history[0]), [list(r) for r in history[1]]
-
-    def _on_training_start(self) -> None:
-        super()._on_training_start()
-        if not self.resumed:
-            self._on_step()  # n_calls is still 0, so EvalCallback's period test passes
-
-
-class RunCheckpoint(BaseCallback):
-    """After each evaluation (as EvalCallback's ``callback_after_eval``): the model, its replay buffer and the
-    evaluations so far, so that :func:`run_one` resumes an interrupted run from there.
-
-    A checkpoint is a folder ``<folder>/current`` holding the model, the buffer and ``state.json`` (the spec's
-    identity, the agent steps, the evaluations, the training time). A new one is written whole into ``next/`` and
-    then swapped in, so an interruption at any moment leaves a complete checkpoint (``current/``, or mid-swap
-    ``next/`` or ``previous/``), which :meth:`latest` finds. The transition of the step being checkpointed is lost (SB3 stores
-    it after the callbacks). Random-number states are not saved: a resumed run continues from the checkpoint, not
-    bit for bit as the uninterrupted run would have.
-
-    :param folder: the run's checkpoint folder
-    :param spec: the run
-    :param seconds_before: training time of the earlier segments of the run
-    :param started: Unix time the run's first segment started
-    """
-
-    MODEL, BUFFER, STATE = "model.zip", "replay_buffer.pkl", "state.json"
-
-    def __init__(self, folder: Path, spec: RunSpec, seconds_before: float = 0.0, started: float | None = None):
-        super().__init__()
-        self.folder, self.spec, self.seconds_before = folder, spec, seconds_before
-        self.segment_start, self.started = time.perf_counter(), time.time() if started is None else started
-
-    def seconds(self) -> float:
-        """Training time of the whole run so far, resumed segments included."""
-        return self.seconds_before + time.perf_counter() - self.segment_start
-
-    @classmethod
-    def _complete(cls, path: Path) -> bool:
-        return all((path / name).is_file() for name in (cls.MODEL, cls.BUFFER, cls.STATE))
-
-    @classmethod
-    def latest(cls, folder: Path) -> tuple[Path, dict[str, Any]] | None:
-        """The newest complete checkpoint in ``folder`` (``current/``, or ``next/`` or ``previous/`` after a crash
-        mid-swap) and its state, or None."""
-        found = [folder / name for name in ("current", "next", "previous") if cls._complete(folder / name)]
-        states = [(json.loads((path / cls.STATE).read_text()), path) for path in found]
-        if not states:
-            return None
-        state, path = max(states, key=lambda item: item[0]["agent_steps"])
-        return path, state
-
-    @classmethod
-    def settle(cls, folder: Path, path: Path) -> Path:
-        """Make the checkpoint at ``path`` (from :meth:`latest`) the folder's ``current/`` one, finishing a swap
-        that a crash interrupted; returns its path."""
-        if path.name == "next":
-            cls._swap_in(folder)
-        elif path.name == "previous":
-            shutil.rmtree(folder / "current", ignore_errors=True)
-            os.replace(path, folder / "current")
-        return folder / "current"
-
-    @classmethod
-    def _swap_in(cls, folder: Path) -> None:
-        # At every moment one complete checkpoint exists: next/ is whole before current/ moves aside.
-        staged, current, previous = folder / "next", folder / "current", folder / "previous"
-        if cls._complete(current):
-            shutil.rmtree(previous, ignore_errors=True)
-            os.replace(current, previous)
-        os.replace(staged, current)
-        shutil.rmtree(previous, ignore_errors=True)
-
-    def _on_step(self) -> bool:
-        evaluations = self.parent
-        if self.num_timesteps == 0 or evaluations is None:
-            return True  # nothing to resume from before the first gradient step
-        staged = self.folder / "next"
-        shutil.rmtree(staged, ignore_errors=True)
-        staged.mkdir(parents=True)
-        self.model.save(staged / self.MODEL)
-        self.model.save_replay_buffer(staged / self.BUFFER)  # type: ignore[attr-defined]
-        state = {
-            "spec": self.spec.identity(),
-            "agent_steps": int(self.num_timesteps),
-            "timesteps": [int(t) for t in evaluations.evaluations_timesteps],  # type: ignore[attr-defined]
-            "results": [[float(r) for r in rs] for rs in evaluations.evaluations_results],  # type: ignore[attr-defined]
-            "seconds": self.seconds(),
-            "started": self.started,
-        }
-        (staged / self.STATE).write_text(json.dumps(state))  # last: it is what makes next/ complete
-        self._swap_in(self.folder)
-        return True
 
 
 def _make_env(spec: RunSpec) -> Any:
@@ -359,7 +250,7 @@ def run_one(
     else:
         model = make(spec.method, _make_env(spec), seed=spec.seed, device=spec.device, **spec.overrides)
     resumed_from = int(model.num_timesteps)
-    checkpoint = RunCheckpoint(folder, spec, seconds_before, started_first) if folder is not None else None
+    checkpoint = RunCheckpoint(folder, spec.identity(), seconds_before, started_first) if folder is not None else None
     # EvalCallback keeps the episode returns only when it also writes them; its file is not needed (the result is).
     with tempfile.TemporaryDirectory() as scratch:
         evaluations = EvalFromStart(
@@ -407,29 +298,6 @@ def run_one(
         "finished": started + seconds,
         "torch_threads": th.get_num_threads(),
     }
-
-
-def random_policy_returns(task: str, env_kwargs: dict[str, Any], episodes: int = 10, seed: int = 0) -> list[float]:
-    """Returns of uniformly random actions on ``task``: the floor a trained run must clear.
-
-    :param task: env id
-    :param env_kwargs: options of ``gymnasium.make``
-    :param episodes: episodes to run
-    :param seed: seed of the env and of the action sampling
-    """
-    env = _make_env(RunSpec("random", task, seed, 1, 1, env_kwargs=env_kwargs))
-    env.action_space.seed(seed)
-    returns = []
-    for episode in range(episodes):
-        env.reset(seed=seed + episode)
-        total, done = 0.0, False
-        while not done:
-            _, reward, terminated, truncated, _ = env.step(env.action_space.sample())
-            total += float(reward)
-            done = terminated or truncated
-        returns.append(total)
-    env.close()
-    return returns
 
 
 # ---------------------------------------------------------------------------------------------------------------------
@@ -597,260 +465,3 @@ def _write_atomically(path: Path, data: bytes) -> None:
     tmp = path.with_name(path.name + ".tmp")
     tmp.write_bytes(data)
     tmp.replace(path)
-
-
-# ---------------------------------------------------------------------------------------------------------------------
-# Summaries: the paper's table (final return, mean +- s.e. across seeds), IQM with a 95% CI, learning curves.
-
-
-def final_scores(results: Sequence[dict[str, Any]]) -> dict[str, dict[str, list[float]]]:
-    """task -> method -> each seed's final score (the mean return of its last evaluation), in seed order."""
-    scores: dict[str, dict[str, list[tuple[int, float]]]] = {}
-    for result in results:
-        spec = result["spec"]
-        scores.setdefault(spec["task"], {}).setdefault(spec["method"], []).append(
-            (spec["seed"], float(np.mean(result["returns"][-1])))
-        )
-    return {task: {m: [s for _, s in sorted(runs)] for m, runs in by_method.items()} for task, by_method in scores.items()}
-
-
-def _label(method: str) -> str:
-    from sb3_mib.baselines.registry import CONTENDERS
-
-    return CONTENDERS[method].label if method in CONTENDERS else method
-
-
-def _mean_se(values: Sequence[float]) -> str:
-    array = np.asarray(values, dtype=np.float64)
-    if len(array) < 2:
-        return _fmt(float(array.mean()))
-    return f"{_fmt(float(array.mean()))} ± {_fmt(float(array.std(ddof=1) / math.sqrt(len(array))))}"
-
-
-def paper_table(
-    results: Sequence[dict[str, Any]], methods: Sequence[str], random_returns: dict[str, list[float]] | None = None
-) -> str:
-    """The paper's table: one row per task, one column per method, final return as mean ± s.e. across seeds.
-
-    :param results: run results
-    :param methods: column order
-    :param random_returns: task -> a random policy's episode returns (an extra column, mean ± s.e. across episodes)
-    """
-    scores = final_scores(results)
-    header = ["task", *(_label(m) for m in methods)] + (["random policy"] if random_returns else [])
-    lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
-    for task, by_method in scores.items():
-        cells = [task.removeprefix("sb3_mib/")] + [_mean_se(by_method[m]) if m in by_method else "-" for m in methods]
-        if random_returns:
-            cells.append(_mean_se(random_returns[task]) if task in random_returns else "-")
-        lines.append("| " + " | ".join(cells) + " |")
-    return "\n".join(lines)
-
-
-def iqm_table(results: Sequence[dict[str, Any]], methods: Sequence[str], reps: int = 2000) -> str:
-    """IQM of the final scores with a 95% stratified-bootstrap CI, per task and over all tasks (rliable's method).
-
-    The all-tasks row pools each method's runs of every task (one column per task, resampled within it); it is
-    left out when the methods' tasks or seed counts differ.
-    """
-    scores = final_scores(results)
-    header = ["task", *(_label(m) for m in methods)]
-    lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
-
-    def cell(values: np.ndarray) -> str:
-        low, high = stratified_bootstrap_ci(values, reps=reps)
-        return f"{_fmt(interquartile_mean(values))} [{_fmt(low)}, {_fmt(high)}]"
-
-    for task, by_method in scores.items():
-        row = [task.removeprefix("sb3_mib/")]
-        row += [cell(np.asarray(by_method[m])) if m in by_method else "-" for m in methods]
-        lines.append("| " + " | ".join(row) + " |")
-    if len(scores) > 1:
-        row = ["all tasks"]
-        for method in methods:
-            columns = [by_method.get(method) for by_method in scores.values()]
-            same_shape = all(c is not None for c in columns) and len({len(c) for c in columns if c is not None}) == 1
-            row.append(cell(np.asarray(columns, dtype=np.float64).T) if same_shape else "-")
-        lines.append("| " + " | ".join(row) + " |")
-    return "\n".join(lines)
-
-
-def plot_curves(
-    results: Sequence[dict[str, Any]],
-    methods: Sequence[str],
-    folder: str | Path,
-    prefix: str,
-    label: str = "",
-    random_returns: dict[str, list[float]] | None = None,
-) -> list[Path]:
-    """One PNG per task: each method's mean evaluation return and 95% bootstrap band across seeds, x in env steps.
-
-    :param label: added to each title (the profile)
-    :param random_returns: task -> a random policy's returns, drawn as a dashed line at their mean
-    :return: the files written (``folder / f"{prefix}_{task}.png"``)
-    """
-    from sb3_mib.plots import plot
-
-    by_task: dict[str, dict[str, list[tuple[np.ndarray, np.ndarray]]]] = {}
-    for result in results:
-        curve = (np.asarray(result["env_steps"], dtype=np.float64), np.asarray(result["returns"]).mean(axis=1))
-        by_task.setdefault(result["spec"]["task"], {}).setdefault(result["spec"]["method"], []).append(curve)
-    written = []
-    for task, by_method in by_task.items():
-        panels = {"return": {_label(m): by_method[m] for m in methods if m in by_method}}
-        output = Path(folder) / f"{prefix}_{env_folder_name(task).removeprefix('sb3_mib-')}.png"
-        episodes = next(len(r["returns"][0]) for r in results if r["spec"]["task"] == task)
-        title = f"{task.removeprefix('sb3_mib/')} ({f'{label}, ' if label else ''}{episodes} eval episodes)"
-        random = (random_returns or {}).get(task)
-        plot(panels, title, output, references={"random policy": float(np.mean(random))} if random else None)
-        written.append(output)
-    return written
-
-
-# ---------------------------------------------------------------------------------------------------------------------
-# Zero-shot robustness: the paper's Tables 2 (methods under white noise and natural backgrounds) and 3 (MIB's
-# ablations with and without noise), and the return against the noise level.
-
-
-def zero_shot_scores(results: Sequence[dict[str, Any]]) -> dict[str, dict[str, dict[str, list[float]]]]:
-    """task -> method -> condition -> each seed's score (its mean zero-shot return), in seed order.
-
-    Runs without zero-shot results are left out.
-    """
-    scores: dict[str, dict[str, dict[str, list[tuple[int, float]]]]] = {}
-    for result in results:
-        if "zero_shot" not in result:
-            continue
-        spec = result["spec"]
-        by_condition = scores.setdefault(spec["task"], {}).setdefault(spec["method"], {})
-        for condition, returns in result["zero_shot"]["returns"].items():
-            by_condition.setdefault(condition, []).append((spec["seed"], float(np.mean(returns))))
-    return {
-        task: {m: {c: [s for _, s in sorted(runs)] for c, runs in by_c.items()} for m, by_c in by_method.items()}
-        for task, by_method in scores.items()
-    }
-
-
-def relative_returns(perturbed: Sequence[float], clean: Sequence[float]) -> list[float]:
-    """Each seed's perturbed score over its clean score (NaN where the clean score is not positive).
-
-    Both come from the same zero-shot episodes, so the ratio isolates what the perturbation costs; it is what
-    "more robust" means when methods differ in clean return.
-    """
-    return [p / c if c > 0 else math.nan for p, c in zip(perturbed, clean, strict=True)]
-
-
-def _stats(values: Sequence[float], reps: int) -> dict[str, Any]:
-    """:func:`sb3_mib.evaluate.summarize` of the defined values (a ratio is NaN for a seed whose clean score is not
-    positive); ``n`` counts the seeds they cover, ``values`` keeps them all."""
-    array = np.asarray(values, dtype=np.float64)
-    finite = array[np.isfinite(array)]
-    stats: dict[str, Any] = {"values": [float(v) for v in array], "n": len(finite)}
-    if len(finite) == 0:
-        return {**stats, "mean": math.nan, "se": math.nan, "iqm": math.nan, "ci": [math.nan, math.nan]}
-    summary = summarize(finite.tolist(), reps=reps)
-    return {**stats, "mean": summary["mean"], "se": summary["se"], "iqm": summary["iqm"], "ci": summary["iqm_ci"]}
-
-
-def robustness_summary(
-    results: Sequence[dict[str, Any]], methods: Sequence[str], conditions: Sequence[str], reps: int = 2000
-) -> dict[str, dict[str, dict[str, dict[str, Any]]]]:
-    """task -> method -> condition -> statistics across seeds, for the reports.
-
-    Each condition has ``values`` (the seeds' scores), ``mean``, ``se``, ``iqm`` and ``ci`` (the IQM's 95%
-    stratified-bootstrap interval); each perturbed condition also has ``relative``, the same statistics of
-    :func:`relative_returns` against the clean condition.
-
-    :param conditions: condition names, :data:`sb3_mib.evaluate.CLEAN` first
-    """
-    summary: dict[str, dict[str, dict[str, dict[str, Any]]]] = {}
-    for task, by_method in zero_shot_scores(results).items():
-        for method in methods:
-            if method not in by_method:
-                continue
-            scores = by_method[method]
-            cells = summary.setdefault(task, {}).setdefault(method, {})
-            for condition in conditions:
-                cells[condition] = _stats(scores[condition], reps)
-                if condition != CLEAN:
-                    cells[condition]["relative"] = _stats(relative_returns(scores[condition], scores[CLEAN]), reps)
-    return summary
-
-
-def condition_label(condition: str) -> str:
-    """A column heading: ``clean``, ``white noise std 0.1``, ``natural backgrounds``."""
-    if condition.startswith("white_noise_"):
-        return f"white noise std {condition.removeprefix('white_noise_')}"
-    return condition.replace("_", " ")
-
-
-def _cell(stats: dict[str, Any], key: str, ratio: bool = False) -> str:
-    """``mean ± s.e.`` (``key="mean"``) or ``IQM [low, high]`` (``"iqm"``), ratios to 2 decimals; ``(n of N)`` when
-    some seeds have no value; ``-`` when none has."""
-    fmt = (lambda value: f"{value:.2f}") if ratio else _fmt
-    if math.isnan(stats["mean"]):
-        return "-"
-    if key == "iqm":
-        text = f"{fmt(stats['iqm'])} [{fmt(stats['ci'][0])}, {fmt(stats['ci'][1])}]"
-    else:
-        text = fmt(stats["mean"]) if math.isnan(stats["se"]) else f"{fmt(stats['mean'])} ± {fmt(stats['se'])}"
-    missing = len(stats["values"]) - stats["n"]
-    return f"{text} ({stats['n']} of {len(stats['values'])} seeds)" if missing else text
-
-
-def robustness_table(summary: dict[str, dict[str, dict[str, dict[str, Any]]]], conditions: Sequence[str]) -> str:
-    """Two Markdown tables of :func:`robustness_summary`, one row per task and method: mean ± s.e. across seeds of
-    each condition and of each perturbed condition's relative return (perturbed / clean, the seeds' ratios), then the
-    same columns as IQMs with their 95% stratified-bootstrap CIs. A ratio a seed lacks (clean score not positive) is
-    left out, and the cell says over how many seeds it is."""
-    perturbed = [c for c in conditions if c != CLEAN]
-    header = [
-        "task",
-        "method",
-        *(condition_label(c) for c in conditions),
-        *(f"relative, {condition_label(c)}" for c in perturbed),
-    ]
-    means = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
-    iqms = list(means)
-    for task, by_method in summary.items():
-        for method, cells in by_method.items():
-            row = [task.removeprefix("sb3_mib/"), _label(method)]
-            for lines, key in ((means, "mean"), (iqms, "iqm")):
-                values = [_cell(cells[c], key) for c in conditions]
-                values += [_cell(cells[c]["relative"], key, ratio=True) for c in perturbed]
-                lines.append("| " + " | ".join([*row, *values]) + " |")
-    return (
-        "\n".join(means) + "\n\nIQM across seeds, with its 95% stratified-bootstrap confidence interval:\n\n" + "\n".join(iqms)
-    )
-
-
-def plot_robustness(
-    results: Sequence[dict[str, Any]], methods: Sequence[str], folder: str | Path, zero_shot: ZeroShot, label: str = ""
-) -> list[Path]:
-    """One PNG per task: return against the white-noise level (0 = clean) per method with 95% bands across seeds,
-    and beside it the relative return (each seed's perturbed over its clean score).
-
-    :return: the files written (``folder / f"robustness_{task}.png"``)
-    """
-    from sb3_mib.plots import plot
-
-    sigmas = np.asarray([0.0, *zero_shot.noise_stds])
-    names = [CLEAN, *(noise_condition_name(std) for std in zero_shot.noise_stds)]
-    written = []
-    for task, by_method in zero_shot_scores(results).items():
-        absolute: dict[str, list[tuple[np.ndarray, np.ndarray]]] = {}
-        relative: dict[str, list[tuple[np.ndarray, np.ndarray]]] = {}
-        for method in methods:
-            if method not in by_method:
-                continue
-            scores = np.asarray([by_method[method][name] for name in names])  # (levels, seeds)
-            absolute[_label(method)] = [(sigmas, column) for column in scores.T]
-            ratios = np.asarray([relative_returns(row, scores[0]) for row in scores])
-            relative[_label(method)] = [(sigmas, column) for column in ratios.T]
-        output = Path(folder) / f"robustness_{env_folder_name(task).removeprefix('sb3_mib-')}.png"
-        title = f"{task.removeprefix('sb3_mib/')} ({f'{label}, ' if label else ''}{zero_shot.episodes} episodes, zero-shot)"
-        panels = {"return": absolute, "relative return (perturbed / clean)": relative}
-        ylabels = {"relative return (perturbed / clean)": "ratio"}
-        plot(panels, title, output, xlabel="proprio white-noise std", ylabels=ylabels, markers=True)
-        written.append(output)
-    return written

@@ -66,7 +66,7 @@ def test_robustness_eval_logs_every_condition_to_csv_and_tensorboard(tmp_path: P
     assert saved["results_clean"].shape == (2, 1)
     assert callback.last_mean_rewards.keys() == set(conditions)
     # What `python -m sb3_mib.plots --source robustness` draws: one panel per condition.
-    from sb3_mib.plots import load_curves
+    from sb3_mib.zoo_runs import load_curves
 
     curves = load_curves(tmp_path, "robustness")
     assert set(curves) == set(conditions) and list(curves["clean"][0]) == [20, 40]

@@ -14,6 +14,10 @@ from conftest import TINY_POLICY_KWARGS
 from stable_baselines3.common.env_util import make_vec_env
 
 from sb3_mib import evaluate
+from sb3_mib.conditions import make_conditions
+from sb3_mib.statistics import interquartile_mean, stratified_bootstrap_ci, summarize
+from sb3_mib.tables import evaluation_table
+from sb3_mib.zoo_runs import ModelRun
 
 ENV_ID = "sb3_mib/HurdleWalkerWalk-v0"
 ENV_KWARGS = {"image_size": 32, "render_quality": "fast", "max_episode_steps": 8}
@@ -21,23 +25,23 @@ ENV_KWARGS = {"image_size": 32, "render_quality": "fast", "max_episode_steps": 8
 
 def test_interquartile_mean_and_bootstrap_by_hand():
     # 8 scores: the IQM drops the lowest 2 (-50, 1) and the highest 2 (6, 100) -> mean(2, 3, 4, 5).
-    assert evaluate.interquartile_mean(np.array([100.0, 1, 2, 3, 4, 5, 6, -50])) == 3.5
+    assert interquartile_mean(np.array([100.0, 1, 2, 3, 4, 5, 6, -50])) == 3.5
     # 5 scores: int(0.25 * 5) = 1 dropped at each end (scipy.stats.trim_mean's rule).
-    assert evaluate.interquartile_mean(np.array([0.0, 10, 20, 30, 1000])) == 20.0
-    low, high = evaluate.stratified_bootstrap_ci(np.array([1.0, 2, 3, 4, 5, 6, 7, 8]), reps=500)
+    assert interquartile_mean(np.array([0.0, 10, 20, 30, 1000])) == 20.0
+    low, high = stratified_bootstrap_ci(np.array([1.0, 2, 3, 4, 5, 6, 7, 8]), reps=500)
     assert 1 <= low < 4.5 < high <= 8
     # Identical runs: the interval collapses onto the value.
-    assert evaluate.stratified_bootstrap_ci(np.full((4, 2), 3.0), reps=50) == (3.0, 3.0)
+    assert stratified_bootstrap_ci(np.full((4, 2), 3.0), reps=50) == (3.0, 3.0)
 
 
-def test_summarize_and_markdown_table():
-    stats = evaluate.summarize([900.0, 920.0, 940.0, 960.0, 980.0], reps=200)
-    assert stats["mean"] == 940.0 and stats["n_runs"] == 5
+def test_summarize_and_evaluation_table():
+    stats = summarize([900.0, 920.0, 940.0, 960.0, 980.0], reps=200)
+    assert stats["mean"] == 940.0 and stats["n"] == 5
     assert math.isclose(stats["se"], np.std([900, 920, 940, 960, 980], ddof=1) / math.sqrt(5))
     assert stats["iqm"] == 940.0
-    single = evaluate.summarize([12.5], reps=10)
-    assert math.isnan(single["se"]) and single["iqm_ci"] == [12.5, 12.5]
-    table = evaluate.markdown_table({"MIB": {"clean": stats, "white_noise_0.1": single}}, ["clean", "white_noise_0.1"])
+    single = summarize([12.5], reps=10)
+    assert math.isnan(single["se"]) and single["ci"] == [12.5, 12.5]
+    table = evaluation_table({"MIB": {"clean": stats, "white_noise_0.1": single}}, ["clean", "white_noise_0.1"])
     header, rule, row = table.splitlines()
     assert header.startswith("| method | seeds | clean (mean ± s.e.) | clean IQM [95% CI] |")
     assert rule.count("---") == 6
@@ -46,12 +50,12 @@ def test_summarize_and_markdown_table():
 
 
 def test_conditions():
-    names = [c.name for c in evaluate.make_conditions((0.05, 0.2), "noise")]
+    names = [c.name for c in make_conditions((0.05, 0.2), "noise")]
     assert names == ["clean", "white_noise_0.05", "white_noise_0.2", "natural_backgrounds"]
-    background = evaluate.make_conditions((), "noise")[-1]
+    background = make_conditions((), "noise")[-1]
     assert background.env_kwargs == {"background": "noise", "background_split": "test"}  # unseen videos
     with pytest.raises(ValueError, match="> 0"):
-        evaluate.make_conditions((-0.1,))
+        make_conditions((-0.1,))
 
 
 @pytest.fixture(scope="module")
@@ -98,13 +102,9 @@ def test_evaluate_two_models_writes_table_csv_and_json(two_models: list[Path], t
 
 def test_evaluation_is_reproducible(two_models: list[Path]):
     """The eval env is seeded once per (model, condition): evaluating a model twice gives the same returns."""
-    run = evaluate.ModelRun("MIB", "mib_sac", two_models[0])
-    first = evaluate.run_evaluation(
-        ENV_ID, [run], evaluate.make_conditions((), None), 2, env_kwargs=ENV_KWARGS, progress=False
-    )
-    again = evaluate.run_evaluation(
-        ENV_ID, [run], evaluate.make_conditions((), None), 2, env_kwargs=ENV_KWARGS, progress=False
-    )
+    run = ModelRun("MIB", "mib_sac", two_models[0])
+    first = evaluate.run_evaluation(ENV_ID, [run], make_conditions((), None), 2, env_kwargs=ENV_KWARGS, progress=False)
+    again = evaluate.run_evaluation(ENV_ID, [run], make_conditions((), None), 2, env_kwargs=ENV_KWARGS, progress=False)
     assert [r["return"] for r in first] == [r["return"] for r in again]
 
 

@@ -16,19 +16,11 @@ import numpy as np
 import pytest
 
 from sb3_mib import grid
-from sb3_mib.grid import (
-    RunCheckpoint,
-    RunSpec,
-    ZeroShot,
-    final_scores,
-    iqm_table,
-    paper_table,
-    relative_returns,
-    robustness_summary,
-    robustness_table,
-    run_grid,
-    run_one,
-)
+from sb3_mib.callbacks import RunCheckpoint
+from sb3_mib.grid import RunSpec, ZeroShot, run_grid, run_one
+from sb3_mib.scores import all_tasks_summary, final_scores, final_summary, robustness_summary
+from sb3_mib.statistics import relative_returns, summarize
+from sb3_mib.tables import iqm_table, paper_table, robustness_table
 
 BENCHMARK = Path(__file__).resolve().parents[1] / "benchmarks" / "learning.py"
 TASK = "sb3_mib/HurdleWalkerWalk-v0"
@@ -244,7 +236,7 @@ def test_final_scores_are_the_last_evaluation_means_in_seed_order():
 def test_paper_table_is_mean_and_standard_error_across_seeds():
     results = [fake_result("mib", TASK, seed, [score, score]) for seed, score in enumerate([100.0, 200.0, 300.0])]
     results.append(fake_result("vanilla_sac", TASK, 0, [7.0, 9.0]))
-    table = paper_table(results, ["mib", "vanilla_sac", "drq_sac"], {TASK: [1.0, 3.0]})
+    table = paper_table(final_summary(results), ["mib", "vanilla_sac", "drq_sac"], {TASK: summarize([1.0, 3.0])})
     se = 100.0 / math.sqrt(3)  # std (ddof=1) of 100, 200, 300 is 100
     assert table.splitlines()[0] == "| task | MIB | Vanilla SAC | DrQ | random policy |"
     assert table.splitlines()[2] == f"| HurdleWalkerWalk-v0 | 200 ± {se:.1f} | 8.0 | - | 2.0 ± 1.0 |"
@@ -254,7 +246,7 @@ def test_iqm_table_pools_tasks_with_a_stratified_bootstrap():
     other = "sb3_mib/HurdleWalkerRun-v0"
     results = [fake_result("mib", TASK, s, [v, v]) for s, v in enumerate([0.0, 10.0, 20.0, 1000.0])]
     results += [fake_result("mib", other, s, [v, v]) for s, v in enumerate([5.0, 15.0, 25.0, 35.0])]
-    lines = iqm_table(results, ["mib"], reps=200).splitlines()
+    lines = iqm_table(final_summary(results, reps=200), ["mib"], all_tasks_summary(results, ["mib"], reps=200)).splitlines()
     # IQM drops the lowest and highest quarter: (10 + 20) / 2 on the first task, whatever the outlier.
     assert lines[2].startswith("| HurdleWalkerWalk-v0 | 15.0 [")
     # All 8 runs pooled: the middle four are 10, 15, 20, 25.

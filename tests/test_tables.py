@@ -64,24 +64,15 @@ def test_grid_reports_rebuild_the_committed_files_byte_for_byte(tmp_path: Path, 
 
 def fixed_rows(runs: list[Any], conditions: list[Any], n_episodes: int, **kwargs: Any) -> list[dict[str, Any]]:
     """Episode rows as ``run_evaluation`` gives them, with returns fixed by the run, condition and episode."""
+    from sb3_mib.evaluate import CSV_FIELDS
+
     rows = []
     for r, run in enumerate(runs):
         for c, condition in enumerate(conditions):
             for episode in range(n_episodes):
                 value = 100.0 / (1 + c) + 37.25 * r - 3.1 * episode + 0.123456789 * (r + 1) * (episode + 2)
-                rows.append(
-                    {
-                        "method": run.label,
-                        "algo": run.algo,
-                        "run": run.name,
-                        "model": str(run.path),
-                        "seed": run.seed,
-                        "condition": condition.name,
-                        "episode": episode,
-                        "return": value,
-                        "length": 500 - episode,
-                    }
-                )
+                cells = [run.label, run.algo, run.name, str(run.path), run.seed, condition.name, episode, value, 500 - episode]
+                rows.append(dict(zip(CSV_FIELDS, cells, strict=True)))
     return rows
 
 

@@ -188,6 +188,7 @@ def test_continue_training_and_optimize_with_the_launcher(zoo_run: Path, tmp_pat
 
 def test_evaluate_and_plot_zoo_runs(zoo_run: Path, tmp_path: Path):
     from sb3_mib import evaluate, plots
+    from sb3_mib.zoo_runs import collect, run_folders
 
     summary = evaluate.main(
         ["--env", ENV_ID, "-f", str(zoo_run), "--algo", "mib_sac", "-n", "1", "--noise-stds", "0.1", "--no-background",
@@ -197,16 +198,16 @@ def test_evaluate_and_plot_zoo_runs(zoo_run: Path, tmp_path: Path):
     png = plots.main(["--env", ENV_ID, "-f", str(zoo_run), "--algo", "mib_sac", "-o", str(tmp_path / "curve.png")])
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     # x in environment steps: agent steps x action repeat 2.
-    _, panels = plots.collect({"mib_sac": plots.run_folders(zoo_run, "mib_sac", ENV_ID)}, ENV_ID, "eval")
+    _, panels = collect({"mib_sac": run_folders(zoo_run, "mib_sac", ENV_ID)}, ENV_ID, "eval")
     (steps, _), *_ = panels["return"]["mib_sac"]
     assert list(steps) == [120, 240]
-    _, monitor = plots.collect({"mib_sac": plots.run_folders(zoo_run, "mib_sac", ENV_ID)}, ENV_ID, "monitor")
+    _, monitor = collect({"mib_sac": run_folders(zoo_run, "mib_sac", ENV_ID)}, ENV_ID, "monitor")
     (steps, returns), *_ = monitor["return"]["mib_sac"]
     assert steps[0] == 40 and len(steps) == len(returns) == 6  # 120 agent steps = six 20-step episodes
 
 
 def test_mean_and_confidence_band_across_seeds():
-    from sb3_mib.plots import mean_and_ci
+    from sb3_mib.statistics import mean_and_ci
 
     x = np.array([0.0, 10.0, 20.0])
     band = mean_and_ci([(x, np.array([0.0, 1.0, 2.0])), (x + 5, np.array([2.0, 3.0, 4.0]))], reps=200)
@@ -246,7 +247,7 @@ def test_quickstart_pipeline_at_a_tiny_scale(tmp_path: Path, capsys: pytest.Capt
     assert (folder / "evaluation" / "evaluation.md").is_file()
     assert (folder / "learning_curve.png").read_bytes()[:4] == b"\x89PNG"
     # The curve's reference line: a random policy on the run's own env options (32x32, 10-step episodes).
-    from sb3_mib.grid import random_policy_returns
+    from sb3_mib.rollouts import random_policy_returns
 
     expected = np.mean(random_policy_returns(ENV_ID, {"image_size": 32, "render_quality": "fast", "max_episode_steps": 10}, 1))
     assert f"random policy: mean return {expected:.1f} over 1 episodes" in out
