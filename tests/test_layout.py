@@ -1,0 +1,123 @@
+"""The package's layout (issue 18): no sb3_mib module imports another in a cycle, and no module is over 500 lines.
+
+The import graph is read from the source with ``ast``, every ``import`` counted: module-level, inside functions and
+under ``TYPE_CHECKING`` (a cycle that only a deferred import breaks is still a cycle between the rooms).
+"""
+
+from __future__ import annotations
+
+import ast
+from pathlib import Path
+
+PACKAGE = Path(__file__).resolve().parents[1] / "sb3_mib"
+MAX_LINES = 500
+# Allowed over MAX_LINES by the issue: the replay buffer and the video sources, as they are.
+LONG_MODULES = {"sb3_mib/buffers.py", "sb3_mib/envs/videos.py"}
+
+
+def module_files() -> dict[str, Path]:
+    """Dotted module name -> file, for every module of the package (a package is its ``__init__.py``)."""
+    modules = {}
+    for path in sorted(PACKAGE.rglob("*.py")):
+        parts = path.relative_to(PACKAGE.parent).with_suffix("").parts
+        modules[".".join(parts[:-1] if parts[-1] == "__init__" else parts)] = path
+    return modules
+
+
+def imported_modules(name: str, path: Path, modules: dict[str, Path]) -> set[str]:
+    """The package's modules that ``name`` imports anywhere in its file."""
+    package = name if path.name == "__init__.py" else name.rpartition(".")[0]
+    found = set()
+    for node in ast.walk(ast.parse(path.read_text(), str(path))):
+        if isinstance(node, ast.Import):
+            targets = [alias.name for alias in node.names]
+        elif isinstance(node, ast.ImportFrom):
+            base = node.module or ""
+            if node.level:  # relative: from the package, up level - 1 packages
+                anchor = package.split(".")[: len(package.split(".")) - node.level + 1]
+                base = ".".join([*anchor, base] if base else anchor)
+            # ``from a import b`` imports the module a.b when there is one, else a name of a.
+            targets = [f"{base}.{alias.name}" if f"{base}.{alias.name}" in modules else base for alias in node.names]
+        else:
+            continue
+        for target in targets:
+            while target and target not in modules:  # ``import a.b.c`` of a name inside a module: that module
+                target = target.rpartition(".")[0]
+            if target and target != name:
+                found.add(target)
+    return found
+
+
+def import_graph() -> dict[str, set[str]]:
+    """Module -> the package's modules it imports."""
+    modules = module_files()
+    return {name: imported_modules(name, path, modules) for name, path in modules.items()}
+
+
+def cycles(graph: dict[str, set[str]]) -> list[list[str]]:
+    """The strongly connected components with more than one module (Tarjan's algorithm), each sorted."""
+    index: dict[str, int] = {}
+    low: dict[str, int] = {}
+    stack: list[str] = []
+    on_stack: set[str] = set()
+    components = []
+
+    def visit(node: str) -> None:
+        index[node] = low[node] = len(index)
+        stack.append(node)
+        on_stack.add(node)
+        for successor in sorted(graph[node]):
+            if successor not in index:
+                visit(successor)
+                low[node] = min(low[node], low[successor])
+            elif successor in on_stack:
+                low[node] = min(low[node], index[successor])
+        if low[node] == index[node]:
+            component = []
+            while True:
+                member = stack.pop()
+                on_stack.discard(member)
+                component.append(member)
+                if member == node:
+                    break
+            if len(component) > 1:
+                components.append(sorted(component))
+
+    for node in sorted(graph):
+        if node not in index:
+            visit(node)
+    return components
+
+
+def long_modules() -> dict[str, int]:
+    """File (relative to the repository) -> its line count, for the modules over MAX_LINES."""
+    counts = {
+        path.relative_to(PACKAGE.parent).as_posix(): len(path.read_text().splitlines()) for path in PACKAGE.rglob("*.py")
+    }
+    return {name: count for name, count in sorted(counts.items()) if count > MAX_LINES}
+
+
+def test_the_graph_reader_sees_deferred_and_from_imports():
+    graph = import_graph()
+    assert "sb3_mib.conditions" in graph["sb3_mib.callbacks"]  # module level, ``from sb3_mib.conditions import ...``
+    assert "sb3_mib.baselines.registry" in graph["sb3_mib.tables"]  # inside a function
+    assert "sb3_mib.grid" in graph["sb3_mib.reports"]  # under TYPE_CHECKING
+    assert cycles({"a": {"b"}, "b": {"c"}, "c": {"a"}, "d": {"a"}}) == [["a", "b", "c"]]
+
+
+def test_no_import_cycle_among_the_package_modules():
+    assert cycles(import_graph()) == []
+
+
+def test_no_module_over_500_lines_but_the_allowed_ones():
+    assert set(long_modules()) - LONG_MODULES == set(), long_modules()
+
+
+def test_plots_never_import_the_grid_and_statistics_need_only_numpy():
+    graph = import_graph()
+    assert "sb3_mib.grid" not in graph["sb3_mib.plots"]
+    assert graph["sb3_mib.statistics"] == set()
+    statistics = ast.parse((PACKAGE / "statistics.py").read_text())
+    imported = {alias.name for node in ast.walk(statistics) if isinstance(node, ast.Import) for alias in node.names}
+    imported |= {node.module for node in ast.walk(statistics) if isinstance(node, ast.ImportFrom) and node.module}
+    assert imported <= {"__future__", "math", "collections.abc", "typing", "numpy"}
