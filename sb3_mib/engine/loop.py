@@ -1,0 +1,209 @@
+"""How the engine's gradient steps run: eagerly or as one compiled graph each, with their metrics kept on the device.
+
+:class:`StepLoopSAC` is SB3's SAC whose ``train()`` calls a subclass's gradient step (``_update``, one minibatch,
+returning its metrics as 0-d tensors) ``gradient_steps`` times, with the actor and the targets updated at intervals
+counted across calls. It holds what is the same for every method: the optimizer steps by role (``optimizer.step()``,
+or torch's functional Adam inside a compiled graph), the compiled step (:mod:`sb3_mib.compiling`), the minibatch drawn
+on the host or inside the graph (a buffer on the device), and the metrics summed on the device and recorded in SB3's
+logger only when it is read, so that no gradient step waits for the device.
+"""
+
+from __future__ import annotations
+
+from collections import defaultdict
+from collections.abc import Callable, Sequence
+from typing import Any, TypeVar
+
+import torch as th
+from stable_baselines3 import SAC as SB3SAC
+from stable_baselines3.common.logger import Logger
+from stable_baselines3.common.type_aliases import DictReplayBufferSamples, MaybeCallback
+
+from sb3_mib import compiling
+from sb3_mib.buffers import FrameStackReplayBuffer
+
+__all__ = ["StepLoopSAC"]
+
+SelfStepLoopSAC = TypeVar("SelfStepLoopSAC", bound="StepLoopSAC")
+
+
+class StepLoopSAC(SB3SAC):
+    """SB3's SAC with the engine's train loop; subclasses define the gradient step (:meth:`_update`).
+
+    :param actor_update_interval: update the actor and the temperature every this many gradient steps
+    :param compile: run each gradient step as one ``torch.compile`` graph (see
+        :class:`~sb3_mib.engine.sac.SharedEncoderSAC`); a dict passes ``torch.compile``'s options
+    :param args: :class:`stable_baselines3.SAC`'s arguments
+    :param kwargs: :class:`stable_baselines3.SAC`'s arguments
+    """
+
+    def __init__(self, *args: Any, actor_update_interval: int = 2, compile: bool | dict[str, Any] = False, **kwargs: Any):
+        self.actor_update_interval = actor_update_interval
+        self.compile = compile
+        self._compiled_update: Callable[..., tuple[th.Tensor, tuple[str, ...]]] | None = None  # built by train()
+        self._learning_rate: th.Tensor | None = None  # SB3's current learning rate, on the device, for the compiled step
+        self._compiled_adams: dict[str, compiling.CompiledAdam] = {}
+        # Training metrics summed on the device between two log dumps (see _end_train).
+        self._metric_sums: dict[str, th.Tensor] = {}
+        self._metric_counts: dict[str, int] = {}
+        self._in_train = False
+        super().__init__(*args, **kwargs)
+
+    @property
+    def _engine_trains(self) -> bool:
+        """Whether this loop's ``train()`` trains the policy (else SB3's SAC does)."""
+        return True
+
+    def _update(self, data: DictReplayBufferSamples, update_actor: bool, update_targets: bool) -> dict[str, th.Tensor]:
+        """One gradient step on a minibatch; returns its metrics (0-d tensors on the device)."""
+        raise NotImplementedError
+
+    def _optimizers(self) -> dict[str, th.optim.Optimizer]:
+        """Every optimizer a gradient step steps, by role: critic, actor, temperature (and a subclass's own)."""
+        optimizers = {"critic": self.policy.critic.optimizer, "actor": self.policy.actor.optimizer}
+        if self.ent_coef_optimizer is not None:
+            optimizers["temperature"] = self.ent_coef_optimizer
+        return optimizers
+
+    def _step(self, role: str, grads: Sequence[th.Tensor]) -> None:
+        """One step of the optimizer of ``role`` (a key of :meth:`_optimizers`) with these gradients of its parameters:
+        ``optimizer.step()``, or under ``compile=True`` the same Adam update inside the graph (``CompiledAdam``).
+
+        The actor, the critic and the temperature follow SB3's ``learning_rate`` schedule; the representation
+        optimizer keeps its own constant rate.
+        """
+        if th.compiler.is_compiling():
+            self._compiled_adams[role].step(grads, None if role == "representation" else self._learning_rate)
+            return
+        optimizer = self._optimizers()[role]
+        for param, grad in zip([p for group in optimizer.param_groups for p in group["params"]], grads, strict=True):
+            param.grad = grad
+        optimizer.step()
+
+    def train(self, gradient_steps: int, batch_size: int = 64) -> None:
+        if not self._engine_trains:
+            return super().train(gradient_steps, batch_size)  # SB3's own update for SB3's policies
+        metrics = self._begin_train()
+        for gradient_step in range(gradient_steps):
+            step = self._n_updates + gradient_step
+            update_actor, update_targets = step % self.actor_update_interval == 0, step % self.target_update_interval == 0
+            for name, value in self._gradient_step(batch_size, update_actor, update_targets).items():
+                metrics[name].append(value)
+        self._end_train(gradient_steps, metrics)
+
+    def _begin_train(self) -> dict[str, list[th.Tensor]]:
+        """Training mode and SB3's learning-rate schedule (actor, critic, temperature); returns the metric store."""
+        self._in_train = True  # SB3's code below reads the logger: that must not read the pending metrics
+        self.policy.set_training_mode(True)
+        optimizers: list[th.optim.Optimizer] = [self.policy.actor.optimizer, self.policy.critic.optimizer]
+        if self.ent_coef_optimizer is not None:
+            optimizers.append(self.ent_coef_optimizer)
+        self._update_learning_rate(optimizers)
+        if self.compile:
+            self._prepare_compiled_update()
+            assert self._learning_rate is not None
+            self._learning_rate.fill_(self.lr_schedule(self._current_progress_remaining))  # no recompilation, no sync
+        return defaultdict(list)
+
+    def _gradient_step(self, batch_size: int, update_actor: bool, update_targets: bool) -> dict[str, th.Tensor]:
+        """Sample a minibatch and run :meth:`_update` on it, eager or compiled (``compile=True``).
+
+        A buffer whose frames live on the device draws the minibatch inside the step, and so inside its compiled
+        graph (``FrameStackReplayBuffer.draw``); any other buffer samples on the host first.
+        """
+        buffer = self.replay_buffer
+        data: DictReplayBufferSamples | None = None
+        if isinstance(buffer, FrameStackReplayBuffer) and buffer.storage == "device":
+            if self._vec_normalize_env is not None:
+                raise ValueError("A replay buffer on the device cannot apply VecNormalize: use storage='host'.")
+            buffer._mirror()  # built here if missing (after a reset or a load), never inside the graph
+        else:
+            data = buffer.sample(batch_size, env=self._vec_normalize_env)  # type: ignore[union-attr, assignment]
+        if self._compiled_update is None:
+            return self._sampled_update(data, batch_size, update_actor, update_targets)
+        values, names = self._compiled_update(data, batch_size, update_actor, update_targets)
+        if self.device.type == "cuda":
+            values = values.clone()  # the next CUDA-graph replay overwrites its outputs
+        return dict(zip(names, values, strict=True))
+
+    def _sampled_update(
+        self, data: DictReplayBufferSamples | None, batch_size: int, update_actor: bool, update_targets: bool
+    ) -> dict[str, th.Tensor]:
+        if data is None:
+            assert isinstance(self.replay_buffer, FrameStackReplayBuffer)
+            data = self.replay_buffer.draw(batch_size)
+        return self._update(data, update_actor, update_targets)
+
+    def _stacked_update(
+        self, data: DictReplayBufferSamples | None, batch_size: int, update_actor: bool, update_targets: bool
+    ) -> tuple[th.Tensor, tuple[str, ...]]:
+        # What gets compiled: the metrics leave the graph as one tensor (one output to copy out of a CUDA graph).
+        metrics = self._sampled_update(data, batch_size, update_actor, update_targets)
+        return th.stack([value.float().reshape(()) for value in metrics.values()]), tuple(metrics)
+
+    def _prepare_compiled_update(self) -> None:
+        """Compile the gradient step on first use, and again when an optimizer's state was replaced (a load)."""
+        if self._compiled_update is not None and all(adam.is_current() for adam in self._compiled_adams.values()):
+            return
+        capturable = self.device.type == "cuda"
+        self._compiled_adams = {role: compiling.CompiledAdam(opt, capturable) for role, opt in self._optimizers().items()}
+        self._learning_rate = th.zeros((), device=self.device)
+        th._dynamo.mark_static_address(self._learning_rate)
+        options = self.compile if isinstance(self.compile, dict) else None
+        self._compiled_update = compiling.compile_step(self._stacked_update, self.device, options)
+
+    def _end_train(self, gradient_steps: int, metrics: dict[str, list[th.Tensor]]) -> None:
+        """Count the updates and add the metrics to running sums kept on the device: no gradient step waits for it.
+
+        The sums are recorded in SB3's logger (as means, one device-to-host transfer for all of them) when the logger
+        is next used: when SB3 dumps its logs, when an evaluation callback logs, or when a user reads
+        ``model.logger.name_to_value``. ``train/<name>`` is then the mean over every gradient step since.
+        """
+        self._n_updates += gradient_steps
+        self._logger.record("train/n_updates", self._n_updates, exclude="tensorboard")
+        for name, values in metrics.items():
+            self._metric_sums[name] = self._metric_sums.get(name, 0) + th.stack(values).float().sum()
+            self._metric_counts[name] = self._metric_counts.get(name, 0) + len(values)
+        self._in_train = False
+
+    def _record_metrics(self) -> None:
+        """Record the means of the pending metric sums in SB3's logger (one transfer) and start new sums."""
+        if not self._metric_sums:
+            return
+        names = list(self._metric_sums)
+        means = th.stack([self._metric_sums[name] / self._metric_counts[name] for name in names]).cpu().numpy()
+        self._metric_sums, self._metric_counts = {}, {}
+        for name, value in zip(names, means, strict=True):
+            self._logger.record(f"train/{name}", float(value))
+
+    @property
+    def logger(self) -> Logger:
+        """SB3's logger, holding the training metrics still pending on the device (recorded on this access, except
+        from inside ``train()``, where reading them would make every gradient step wait for the device)."""
+        if not self._in_train:
+            self._record_metrics()
+        return self._logger
+
+    def learn(
+        self: SelfStepLoopSAC,
+        total_timesteps: int,
+        callback: MaybeCallback = None,
+        log_interval: int = 4,
+        tb_log_name: str = "SAC",
+        reset_num_timesteps: bool = True,
+        progress_bar: bool = False,
+    ) -> SelfStepLoopSAC:
+        return super().learn(
+            total_timesteps=total_timesteps,
+            callback=callback,
+            log_interval=log_interval,
+            tb_log_name=tb_log_name,
+            reset_num_timesteps=reset_num_timesteps,
+            progress_bar=progress_bar,
+        )
+
+    def _excluded_save_params(self) -> list[str]:
+        metrics = ["_metric_sums", "_metric_counts", "_in_train"]
+        # compile is a choice of this process (SAC.load(path, compile=True)), not a property of the weights.
+        compiled = ["compile", "_compiled_update", "_compiled_adams", "_learning_rate"]
+        return [*super()._excluded_save_params(), *metrics, *compiled]
