@@ -2,11 +2,34 @@
 
 from __future__ import annotations
 
+import os
+
 import gymnasium as gym
 import numpy as np
 import pytest
 import torch as th
 from gymnasium import spaces
+
+
+def pytest_configure(config: pytest.Config) -> None:
+    """One torch thread per xdist worker (``-n auto``): the workers already share the cores, and a second thread each
+    would oversubscribe them; tiny networks gain nothing from it."""
+    if os.environ.get("PYTEST_XDIST_WORKER"):
+        th.set_num_threads(1)
+
+
+# Each of these tests compiles its own graphs and shares nothing: xdist may spread them over the workers.
+SPREAD_MODULES = {"test_compile.py"}
+
+
+def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
+    """Under ``--dist loadgroup`` every other module runs on one worker, so that its module-scoped fixtures (a zoo
+    run, a grid, a rendered video folder) are built once."""
+    if not config.pluginmanager.hasplugin("xdist"):
+        return
+    for item in items:
+        if item.path.name not in SPREAD_MODULES:
+            item.add_marker(pytest.mark.xdist_group(item.path.stem))
 
 
 class TinyMultimodalEnv(gym.Env):
