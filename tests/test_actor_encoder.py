@@ -29,6 +29,7 @@ def make_tiny(name: str, actor_encoder: str | None = None, learning_starts: int 
     if actor_encoder is not None:
         policy_kwargs["actor_encoder"] = actor_encoder
     env = kwargs.pop("env", None) or NoisyImageEnv()
+    kwargs.setdefault("initial_burst", False)  # one step per train() call
     return make(name, env, policy_kwargs=policy_kwargs, learning_starts=learning_starts, batch_size=BATCH, seed=0, **kwargs)
 
 

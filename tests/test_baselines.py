@@ -36,6 +36,7 @@ pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 def make_tiny(name: str, learning_starts: int = 100, env: TinyMultimodalEnv | None = None, **kwargs) -> ConcatSAC | SAC:
     kwargs.setdefault("policy_kwargs", tiny_policy_kwargs(name))
+    kwargs.setdefault("initial_burst", False)  # one step per train() call (the burst: test_mib_sac.py)
     env = env or TinyMultimodalEnv()
     return make(name, env, learning_starts=learning_starts, batch_size=BATCH, seed=0, **kwargs)  # type: ignore[return-value]
 

@@ -9,8 +9,9 @@ import numpy as np
 import pytest
 import stable_baselines3
 import torch as th
-from conftest import TINY_POLICY_KWARGS, TinyMultimodalEnv
+from conftest import TINY_POLICY_KWARGS, TinyMultimodalEnv, tiny_policy_kwargs
 from gymnasium import spaces
+from stable_baselines3.common.logger import configure
 
 from sb3_mib import SAC, MIBExtractor, MIBPolicy
 
@@ -20,6 +21,7 @@ BATCH = 32
 def make_model(env: gym.Env | None = None, **kwargs) -> SAC:
     kwargs.setdefault("policy_kwargs", copy.deepcopy(TINY_POLICY_KWARGS))
     kwargs.setdefault("learning_starts", 100)
+    kwargs.setdefault("initial_burst", False)  # one step per train() call: test_the_first_train_is_sac_aes_burst
     return SAC("MIBPolicy", env or TinyMultimodalEnv(), batch_size=BATCH, seed=0, **kwargs)
 
 
@@ -301,3 +303,32 @@ def test_the_actors_log_prob_is_sb3s_without_state_on_the_distribution(tiny_env)
     (expected_gradient,) = th.autograd.grad(expected_actions.sum() + expected_log_prob.sum(), features)
     assert th.equal(actions, expected_actions) and th.equal(log_prob, expected_log_prob)
     assert th.equal(gradient, expected_gradient)  # the same autograd graph, to the last bit
+
+
+@pytest.mark.parametrize("name", ["mib", "drq_sac"])
+def test_the_first_train_is_sac_aes_burst(name, tmp_path):
+    """SAC-AE's train.py: its first update runs init_steps (learning_starts) updates, each with the actor's and the
+    targets'; then one per call, at the intervals. A loaded model does not burst again; initial_burst=False opts out."""
+    from sb3_mib.baselines.registry import contender_kwargs, make
+
+    kwargs = {"policy_kwargs": tiny_policy_kwargs(name), "learning_starts": 24, "batch_size": BATCH, "seed": 0}
+    model = make(name, TinyMultimodalEnv(), **kwargs)
+    assert model.initial_burst
+    model.learn(24)  # random steps only
+    target = [p.detach().clone() for p in model.policy.critic_target.parameters()]
+    model.train(gradient_steps=1, batch_size=BATCH)
+    assert model._n_updates == 24
+    assert model._metric_counts["critic_loss"] == model._metric_counts["actor_loss"] == 24  # the actor at every one
+    assert all(not th.equal(a, b) for a, b in zip(target, model.policy.critic_target.parameters(), strict=True))
+    model.train(gradient_steps=1, batch_size=BATCH)  # step 24: an actor step again (24 % 2 == 0), then one per call
+    model.train(gradient_steps=1, batch_size=BATCH)
+    assert model._n_updates == 26 and model._metric_counts["actor_loss"] == 25
+    model.save(tmp_path / "model.zip")
+    loaded = contender_kwargs(name)[0].load(tmp_path / "model.zip", env=TinyMultimodalEnv())
+    loaded.replay_buffer = model.replay_buffer
+    loaded.set_logger(configure(None, []))
+    loaded.train(gradient_steps=1, batch_size=BATCH)
+    assert loaded._n_updates == 27
+    plain = filled(make(name, TinyMultimodalEnv(), initial_burst=False, **kwargs))
+    plain.train(gradient_steps=1, batch_size=BATCH)
+    assert plain._n_updates == 1

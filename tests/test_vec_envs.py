@@ -25,7 +25,16 @@ def build(name: str, env, keys: dict | None = None):
     policy_kwargs = tiny_policy_kwargs(name)
     policy_kwargs.update(keys or {})
     # gradient_steps=-1: as many gradient steps as transitions collected (n_envs per step), the paper's ratio.
-    return make(name, env, policy_kwargs=policy_kwargs, learning_starts=20, batch_size=16, gradient_steps=-1, seed=0)
+    return make(
+        name,
+        env,
+        policy_kwargs=policy_kwargs,
+        learning_starts=20,
+        batch_size=16,
+        gradient_steps=-1,
+        initial_burst=False,
+        seed=0,
+    )
 
 
 @pytest.mark.parametrize("name", ["mib", "vanilla_sac"])

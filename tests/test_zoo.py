@@ -135,7 +135,7 @@ def test_zoo_collects_with_subprocess_envs_at_one_gradient_step_per_transition(t
 
     logs = tmp_path / "logs"
     # n_envs and gradient_steps extend -params, the last option of zoo_train_args.
-    args = [*zoo_train_args(logs, 80), "n_envs:2", "gradient_steps:-1", "--vec-env", "subproc"]
+    args = [*zoo_train_args(logs, 80), "n_envs:2", "gradient_steps:-1", "initial_burst:False", "--vec-env", "subproc"]
     result = run_python("-c", HOOKED, "rl_zoo3.train", *args)
     assert result.returncode == 0, result.stderr[-3000:]
     model = sb3_mib.SAC.load(logs / "mib_sac" / f"{ENV_DIR}_1" / f"{ENV_DIR}.zip", buffer_size=1)

@@ -31,14 +31,24 @@ class StepLoopSAC(SB3SAC):
     """SB3's SAC with the engine's train loop; subclasses define the gradient step (:meth:`_update`).
 
     :param actor_update_interval: update the actor and the temperature every this many gradient steps
+    :param initial_burst: SAC-AE's first update: the first ``train()`` runs ``learning_starts`` gradient steps at once,
+        each updating the actor and the targets (see :class:`~sb3_mib.engine.sac.SharedEncoderSAC`)
     :param compile: run each gradient step as one ``torch.compile`` graph (see
         :class:`~sb3_mib.engine.sac.SharedEncoderSAC`); a dict passes ``torch.compile``'s options
     :param args: :class:`stable_baselines3.SAC`'s arguments
     :param kwargs: :class:`stable_baselines3.SAC`'s arguments
     """
 
-    def __init__(self, *args: Any, actor_update_interval: int = 2, compile: bool | dict[str, Any] = False, **kwargs: Any):
+    def __init__(
+        self,
+        *args: Any,
+        actor_update_interval: int = 2,
+        initial_burst: bool = True,
+        compile: bool | dict[str, Any] = False,
+        **kwargs: Any,
+    ):
         self.actor_update_interval = actor_update_interval
+        self.initial_burst = initial_burst
         self.compile = compile
         self._compiled_update: Callable[..., tuple[th.Tensor, tuple[str, ...]]] | None = None  # built by train()
         self._learning_rate: th.Tensor | None = None  # SB3's current learning rate, on the device, for the compiled step
@@ -83,10 +93,16 @@ class StepLoopSAC(SB3SAC):
     def train(self, gradient_steps: int, batch_size: int = 64) -> None:
         if not self._engine_trains:
             return super().train(gradient_steps, batch_size)  # SB3's own update for SB3's policies
+        # SAC-AE's train.py: its first update runs init_steps (= learning_starts) updates at once, each with the actor's
+        # and the targets' (its update() sees the same env step, init_steps, which both intervals divide).
+        burst = self.initial_burst and self._n_updates == 0 and self.learning_starts > 0
+        if burst:
+            gradient_steps = max(gradient_steps, self.learning_starts)
         metrics = self._begin_train()
         for gradient_step in range(gradient_steps):
             step = self._n_updates + gradient_step
-            update_actor, update_targets = step % self.actor_update_interval == 0, step % self.target_update_interval == 0
+            update_actor = burst or step % self.actor_update_interval == 0
+            update_targets = burst or step % self.target_update_interval == 0
             for name, value in self._gradient_step(batch_size, update_actor, update_targets).items():
                 metrics[name].append(value)
         self._end_train(gradient_steps, metrics)

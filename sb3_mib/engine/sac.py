@@ -3,16 +3,18 @@ SAC-AE's implementation with all of its hyperparameters").
 
 :class:`SharedEncoderSAC` is SB3's SAC whose ``train()`` runs SAC-AE's gradient step when the policy is the
 engine's (:attr:`SharedEncoderSAC.engine_policy`); with any other policy (``"MultiInputPolicy"``, ...) it is SB3's
-SAC. One gradient step (:meth:`SharedEncoderSAC._update`):
+SAC. One gradient step (:meth:`SharedEncoderSAC._update`), in the order of SAC-AE's ``update``:
 
 1. random shifts of the observations and the next observations (DrQ), ``q_augmentations`` (M) and
    ``target_augmentations`` (K) copies of each (1 and 1 but for DrQ);
 2. the soft TD target, from the target encoder and the target Q networks, averaged over the K copies;
-3. the critic loss (the sum of both Q networks' MSE, averaged over the M copies), and the method's
-   representation loss (:meth:`~SharedEncoderSAC._representation_loss`) on the same forward pass; their gradients
-   are taken before either optimizer steps;
-4. every ``actor_update_interval`` steps the actor and the temperature, on the critic's features detached;
-5. every ``target_update_interval`` steps the EMAs: the Q networks at ``tau``, the encoder and the method's
+3. the critic loss (the sum of both Q networks' MSE, averaged over the M copies) and the method's representation
+   loss (:meth:`~SharedEncoderSAC._representation_loss`), both on the step's one forward pass of the encoder, whose
+   gradients are taken before any optimizer steps; the critic's step;
+4. every ``actor_update_interval`` steps the actor and the temperature (SAC-AE's temperature loss), on the
+   encoder as the critic's step left it (one more forward pass, without gradient);
+5. the representation optimizer's step;
+6. every ``target_update_interval`` steps the EMAs: the Q networks at ``tau``, the encoder and the method's
    target heads at ``encoder_tau``.
 
 A method subclasses it with its policy (:attr:`~SharedEncoderSAC.engine_policy`), its representation loss and its
@@ -63,6 +65,11 @@ class SharedEncoderSAC(StepLoopSAC):
 
     :param encoder_tau: EMA rate of the target encoder and the method's target heads (0.05)
     :param actor_update_interval: update the actor and the temperature every this many gradient steps (2)
+    :param initial_burst: SAC-AE's first update (its ``train.py``): the first ``train()`` runs ``learning_starts``
+        gradient steps at once (1000 with the paper's settings), each updating the actor and the targets, then one
+        step per call as usual (the intervals count on from there). False: one step per call from the start. At paper
+        size the burst costs 1000 updates before the 1001st environment step: about 8 to 16 minutes in fp32 on a
+        2-core CPU, a few seconds on a GPU. Models that were trained or loaded with updates do not burst again.
     :param image_pad: random-shift padding in pixels for image keys (4; 0 turns augmentation off)
     :param compile: run each gradient step as one ``torch.compile`` graph (CUDA graphs on CUDA, inductor on CPU; see
         :mod:`sb3_mib.compiling`); a dict passes ``torch.compile``'s options. The same computation as eager (the same
@@ -89,9 +96,6 @@ class SharedEncoderSAC(StepLoopSAC):
     # and of the observation whose Q losses are averaged. 1 and 1 is SAC-AE's SAC.
     target_augmentations: int = 1
     q_augmentations: int = 1
-    # Which random shift a step draws first, the observation's or the next observation's: each method keeps the order
-    # its numbers were first computed in (MIB: the observation's; the baselines: the next observation's).
-    shift_observations_first: ClassVar[bool] = False
     representation_optimizer: th.optim.Optimizer | None
     # Views of the policy's parameters, rebuilt by _setup_model: what each optimizer steps and each EMA moves.
     _q_params: list[th.Tensor]
@@ -133,6 +137,7 @@ class SharedEncoderSAC(StepLoopSAC):
         device: th.device | str = "auto",
         encoder_tau: float = 0.05,
         actor_update_interval: int = 2,
+        initial_burst: bool = True,
         image_pad: int = 4,
         compile: bool | dict[str, Any] = False,
         _init_setup_model: bool = True,
@@ -176,6 +181,7 @@ class SharedEncoderSAC(StepLoopSAC):
             seed=seed,
             device=device,
             actor_update_interval=actor_update_interval,
+            initial_burst=initial_burst,
             compile=compile,
             _init_setup_model=False,
         )
@@ -306,7 +312,11 @@ class SharedEncoderSAC(StepLoopSAC):
             return rewards + (1 - dones) * discounts * next_v
 
     def _update(self, data: DictReplayBufferSamples, update_actor: bool, update_targets: bool) -> dict[str, th.Tensor]:
-        """One gradient step (see the module docstring) on a sampled minibatch; returns its metrics (0-d tensors).
+        """One gradient step in SAC-AE's order (its ``update``); returns its metrics (0-d tensors on the device).
+
+        The critic's step; then the actor and the temperature, on the encoder as the critic's step left it; then the
+        method's representation step; then the EMAs. The critic's and the representation's gradients both come from
+        the step's one forward pass of the encoder (Algorithm 1 generates the representations once).
 
         :param data: the minibatch, as the replay buffer returns it
         :param update_actor: also step the actor and the temperature (every ``actor_update_interval`` steps)
@@ -317,17 +327,13 @@ class SharedEncoderSAC(StepLoopSAC):
         batch, n_q = data.actions.shape[0], self.q_augmentations
         discounts = data.discounts if data.discounts is not None else self.gamma
         ent_coef = th.exp(self.log_ent_coef.detach()) if self.log_ent_coef is not None else self.ent_coef_tensor
-        observations, next_observations = data.observations, data.next_observations
-        if self.shift_observations_first:
-            inputs = self._shifted_inputs(observations, n_q)  # type: ignore[arg-type]
-        next_inputs = self._shifted_inputs(next_observations, self.target_augmentations)  # type: ignore[arg-type]
+        inputs = self._shifted_inputs(data.observations, n_q)  # type: ignore[arg-type]
+        next_inputs = self._shifted_inputs(data.next_observations, self.target_augmentations)  # type: ignore[arg-type]
         with th.no_grad():  # the next observations go through the target encoder once, for the target and the loss
             next_target_features = policy.target_encoder(next_inputs)
         target_q = self._td_target(next_inputs, next_target_features, data.rewards, data.dones, discounts, ent_coef)
-        if not self.shift_observations_first:
-            inputs = self._shifted_inputs(observations, n_q)  # type: ignore[arg-type]
 
-        # The representation is computed once (Algorithm 1) and shared by the critic loss and the method's loss.
+        # The representation, computed once (Algorithm 1), for the critic loss and the method's loss alike.
         features = policy.encoder(inputs)
         current_q = policy.q_values(features, _repeat(data.actions, n_q))
         # SAC-AE's critic loss (the sum over the Q networks of their MSE), averaged over the M copies (DrQ).
@@ -335,54 +341,38 @@ class SharedEncoderSAC(StepLoopSAC):
         metrics["critic_loss"] = critic_loss.detach()
         first = features[:batch]  # the first shifted copy also feeds the representation loss and the actor
         representation_loss = self._representation_loss(first, data.actions, next_inputs, next_target_features, metrics)
-        self._update_critic(critic_loss, representation_loss)
-
-        first_inputs = {key: value[:batch] for key, value in inputs.items()}
-        self._update_actor_and_targets(update_actor, update_targets, first, first_inputs, ent_coef, metrics)
-        return metrics
-
-    def _update_critic(self, critic_loss: th.Tensor, representation_loss: th.Tensor | None) -> None:
-        """Step the critic's optimizer on the critic loss and, when there is one, the representation optimizer on the
-        representation loss. Both gradients are taken from the same forward pass before either step, so each Adam gets
-        its own loss's gradient (CURL's and SAC-AE's separate encoder updates)."""
-        if representation_loss is None:
-            self._step("critic", th.autograd.grad(critic_loss, self._critic_params))
-            return
-        critic_grads = th.autograd.grad(critic_loss, self._critic_params, retain_graph=True)
-        representation_grads = th.autograd.grad(representation_loss, self._representation_params)
+        # Both gradients before either step, so that each Adam gets its own loss's gradient (SAC-AE's separate
+        # encoder updates); the critic's steps now, the representation's after the actor's.
+        critic_grads = th.autograd.grad(critic_loss, self._critic_params, retain_graph=representation_loss is not None)
+        representation_grads = None
+        if representation_loss is not None:
+            representation_grads = th.autograd.grad(representation_loss, self._representation_params)
         self._step("critic", critic_grads)
-        self._step("representation", representation_grads)
 
-    def _update_actor_and_targets(
-        self,
-        update_actor: bool,
-        update_targets: bool,
-        features: th.Tensor,
-        inputs: dict[str, th.Tensor],
-        ent_coef: th.Tensor,
-        metrics: dict[str, th.Tensor],
-    ) -> None:
-        """The actor and temperature step (``update_actor``) and the EMA of the Q networks and the encoders
-        (``update_targets``).
-
-        The Q networks judge the actor's actions on the critic's ``features``, detached; the actor reads the same
-        features (``actor_encoder="shared"``) or its own copy of the encoder on ``inputs``, whose conv trunks are
-        read detached (``"sac_ae"``). Either way no actor gradient reaches the critic's encoder.
-        """
         if update_actor:
-            q_features = features.detach()
-            shared = self.policy.actor_encoder == "shared"
-            actor_features = q_features if shared else self.policy.actor_extractor(inputs)
-            self._update_actor_and_temperature(actor_features, q_features, ent_coef, metrics)
+            self._update_actor_and_temperature({key: value[:batch] for key, value in inputs.items()}, ent_coef, metrics)
+        if representation_grads is not None:
+            self._step("representation", representation_grads)
         if update_targets:
             with th.no_grad():  # target <- target + tau (online - target): one fused kernel per list, no Python loop
                 th._foreach_lerp_(self._q_target_params, self._q_params, self.tau)
                 th._foreach_lerp_(self._encoder_target_params, self._encoder_params, self.encoder_tau)
+        return metrics
 
     def _update_actor_and_temperature(
-        self, actor_features: th.Tensor, q_features: th.Tensor, ent_coef: th.Tensor, metrics: dict[str, th.Tensor]
+        self, inputs: dict[str, th.Tensor], ent_coef: th.Tensor, metrics: dict[str, th.Tensor]
     ) -> None:
+        """SAC-AE's ``update_actor_and_alpha`` on the observations ``inputs``, after the critic's step.
+
+        The Q networks judge the actor's actions on the critic's encoder as its step left it, without gradient (SAC-AE
+        runs ``critic(obs, pi, detach_encoder=True)`` after ``critic_optimizer.step()``). The actor reads the same
+        features (``actor_encoder="shared"``) or its own copy of the encoder, whose conv trunks, tied to the critic's,
+        it reads detached (``"sac_ae"``). Either way no actor gradient reaches the critic's encoder.
+        """
         policy = self.policy
+        with th.no_grad():
+            q_features = policy.encoder(inputs)
+        actor_features = q_features if policy.actor_encoder == "shared" else policy.actor_extractor(inputs)
         actions_pi, log_prob = policy.actor.action_log_prob_from_features(actor_features)
         log_prob = log_prob.reshape(-1, 1)
         min_q_pi = policy.q_values(q_features, actions_pi).min(dim=1, keepdim=True).values
@@ -392,7 +382,9 @@ class SharedEncoderSAC(StepLoopSAC):
         metrics["ent_coef"] = ent_coef.reshape(())
         if self.ent_coef_optimizer is not None and self.log_ent_coef is not None:
             assert isinstance(self.target_entropy, float)
-            ent_coef_loss = -(self.log_ent_coef * (log_prob.detach() + self.target_entropy)).mean()
+            # SAC-AE's temperature loss, alpha (-log pi - target entropy): its gradient in log alpha is alpha times that
+            # of SB3's log-alpha form, -(log alpha (log pi + target entropy)).
+            ent_coef_loss = (self.log_ent_coef.exp() * (-log_prob.detach() - self.target_entropy)).mean()
             self._step("temperature", th.autograd.grad(ent_coef_loss, [self.log_ent_coef]))
             metrics["ent_coef_loss"] = ent_coef_loss.detach()
 

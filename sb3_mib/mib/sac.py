@@ -12,8 +12,9 @@ target from the target encoder on o_{t+1}; the critic loss, and the MIB loss of 
     InfoNCE( l(m(z_t, a_t)), l^-(z_{t+1}^-) ; W )  the lower bound of I(z_t, a_t; z_{t+1}), z_{t+1}^- from the targets
     L_MIB = alpha KL - InfoNCE
 
-each minimised by its own Adam (the critic's, MIB's); then the actor and the temperature on j_t detached; then the
-EMAs of the target encoder and the target projection head.
+each minimised by its own Adam, both from this one pass: the critic's steps first; then the actor and the temperature
+(on j_t of the encoder as the critic's step left it, detached); then MIB's Adam; then the EMAs of the target encoder
+and the target projection head (the engine's order, SAC-AE's).
 """
 
 from __future__ import annotations
@@ -54,7 +55,6 @@ class SAC(SharedEncoderSAC):
     policy_aliases: ClassVar[dict[str, type[BasePolicy]]] = {**SB3SAC.policy_aliases, "MIBPolicy": MIBPolicy}
     engine_policy = MIBPolicy
     policy: MIBPolicy  # type: ignore[assignment]
-    shift_observations_first = True
 
     def __init__(
         self,
