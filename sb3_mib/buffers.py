@@ -471,6 +471,20 @@ class FrameStore(DictReplayBuffer):
         self.__dict__.update(state)
 
 
+RANDOM_BITS = 62  # th.randint's range for the device draw: int64 integers below 2**62
+
+
+def uniform_below(total: th.Tensor, size: int) -> th.Tensor:
+    """``size`` integers uniform in ``[0, total)``, ``total`` a 0-d int64 tensor read on no host: a compiled step draws
+    them inside its graph.
+
+    ``torch.randint``'s bound is a host number, so the draw is ``randint(0, 2**62) % total``: integers throughout
+    (a float draw scaled by ``total`` is biased under inductor, which makes ``torch.rand`` float32 whatever the dtype
+    asked for), and the modulo favours some values by at most ``total / 2**62`` (below 1e-12 at a million slots).
+    """
+    return th.randint(0, 2**RANDOM_BITS, (size,), device=total.device, dtype=th.int64) % total
+
+
 class FrameStackReplayBuffer(FrameStore):
     """
     Dict replay buffer that stores each rendered frame once and rebuilds frame stacks when sampling.
@@ -539,10 +553,7 @@ class FrameStackReplayBuffer(FrameStore):
         n_valid = mirror["n_valid"]
         ends = th.cumsum(n_valid, dim=0)
         total = ends[-1]
-        # Uniform integers in [0, total) from a tensor bound (randint's bound would be a host number); float64, so
-        # that no slot is likelier than another by more than 1e-10 at any buffer size.
-        uniform = th.rand(batch_size, device=self.device, dtype=th.float64)
-        flat = th.minimum((uniform * total).long(), total - 1)
+        flat = uniform_below(total, batch_size)
         env_indices = th.searchsorted(ends, flat, right=True)
         age = flat - (ends[env_indices] - n_valid[env_indices])
         return (mirror["newest"] - age) % self.buffer_size, env_indices

@@ -337,3 +337,22 @@ def test_sac_learns_with_the_buffer(tmp_path: Any) -> None:
     model.learn(60, reset_num_timesteps=False)
     model.learn(60)  # resets the env mid-episode without a done: the buffer must start a new stack
     assert_same_as_reference(model.replay_buffer, model.replay_buffer.twin)
+
+
+def test_the_device_draw_is_uniform_integers_eager_and_compiled() -> None:
+    """The device buffer's draw (``uniform_below``) is integer throughout. A float draw scaled by the number of slots
+    (what it was) is biased under inductor, whose ``torch.rand`` is float32: with 2**26 + 1 slots, a float32 uniform
+    (24 bits) times the slot count lands on multiples of 4 only, and at 1e5 slots some slots got 0.6% more draws."""
+    from sb3_mib.buffers import uniform_below
+
+    total = th.tensor(2**26 + 1)
+    compiled = th.compile(uniform_below, backend="inductor", fullgraph=True, dynamic=False)
+    for draw in (uniform_below, compiled):
+        th.manual_seed(0)
+        values = draw(total, 4096)
+        assert values.dtype == th.int64 and int(values.min()) >= 0 and int(values.max()) < 2**26 + 1
+        residues = np.bincount((values % 4).numpy(), minlength=4) / len(values)
+        assert np.all(np.abs(residues - 0.25) < 0.04), residues  # every residue, as often as the others
+    th.manual_seed(1)
+    counts = np.bincount(uniform_below(th.tensor(7), 70_000).numpy(), minlength=7)
+    assert counts.sum() == 70_000 and np.all(np.abs(counts / 10_000 - 1) < 0.05), counts  # uniform over 7 slots
