@@ -14,6 +14,12 @@ path. It also reports the compile time (the first two gradient steps: both varia
     python benchmarks/update_throughput.py            # CPU: 5 rounds x 5 timed steps per variant
     python benchmarks/update_throughput.py --steps 200 --device cuda
     python benchmarks/update_throughput.py --compile --device cpu --methods mib,mib_non_loss
+    python benchmarks/update_throughput.py --actor-pass
+
+With ``--actor-pass`` it measures the cost of SAC-AE's step order (issue 17): the actor judged on the encoder as the
+critic's step left it, one more forward pass without gradient every actor update, against the order before, where
+the actor reused the step's features from before the critic's step (emulated here by handing the actor step those
+features), for MIB and Vanilla SAC.
 
 Every variant uses SB3's DictReplayBuffer filled with the same random transitions, so the numbers compare
 updates, not buffers. Results go to benchmarks/results/update_throughput.json (update_throughput_compile_<device>.json
@@ -40,6 +46,7 @@ from sb3_mib import SAC, MIBExtractor
 from sb3_mib.baselines.registry import make
 
 COMPILE_METHODS = ("mib", "mib_non_loss", "vanilla_sac", "drq_sac", "db_sac", "mummi_sac")
+ACTOR_PASS_METHODS = ("mib", "vanilla_sac")
 
 
 class PaperShapedEnv(gym.Env):
@@ -76,7 +83,35 @@ def build(variant: str, env: gym.Env, batch_size: int, device: str):
     if variant.endswith(("/eager", "/compiled")):
         name, mode = variant.split("/")
         return make(name, env, replay_buffer_class=DictReplayBuffer, compile=mode == "compiled", **common)
+    if variant.endswith(("/sac_ae_order", "/previous_order")):
+        name, order = variant.split("/")
+        model = make(name, env, replay_buffer_class=DictReplayBuffer, **common)
+        if order == "previous_order":
+            reuse_step_features(model)
+        return model
     raise ValueError(variant)
+
+
+def reuse_step_features(model) -> None:
+    """The order before issue 17: the actor step reads the features the step computed before the critic's step.
+
+    The online encoder remembers its last forward pass with gradient (the step's); its pass without gradient on the
+    same observations (the actor step's) returns those features detached instead of running again.
+    """
+    encoder = model.policy.encoder
+    remembered: dict[str, object] = {}
+    forward = encoder.forward
+
+    def remembering_forward(observations):
+        pointers = tuple(value.data_ptr() for value in observations.values())
+        if not th.is_grad_enabled() and remembered.get("pointers") == pointers:
+            return remembered["features"].detach()  # type: ignore[union-attr]
+        features = forward(observations)
+        if th.is_grad_enabled():
+            remembered.update(pointers=pointers, features=features)
+        return features
+
+    encoder.forward = remembering_forward
 
 
 def fill(model, env: PaperShapedEnv, n: int, rng: np.random.Generator) -> None:
@@ -136,6 +171,7 @@ def main() -> None:
     parser.add_argument("--device", default="auto")
     parser.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: torch's choice)")
     parser.add_argument("--compile", action="store_true", help="eager against compile=True, per contender")
+    parser.add_argument("--actor-pass", action="store_true", help="SAC-AE's order against the previous one (issue 17)")
     parser.add_argument("--methods", default=",".join(COMPILE_METHODS), help="contenders measured with --compile")
     parser.add_argument("--tf32", choices=["default", "on", "off"], default="default", help="TF32 matmuls and convs on CUDA")
     parser.add_argument("--output", type=Path, default=None, help="JSON results (default: benchmarks/results/...)")
@@ -158,7 +194,15 @@ def main() -> None:
         "torch": th.__version__,
         "stable_baselines3": stable_baselines3.__version__,
     }
-    if args.compile:
+    if args.actor_pass:
+        variants = [f"{name}/{order}" for name in ACTOR_PASS_METHODS for order in ("sac_ae_order", "previous_order")]
+        samples, results, _ = measure(variants, args, device)
+        costs = {name: results[f"{name}/previous_order"] / results[f"{name}/sac_ae_order"] for name in ACTOR_PASS_METHODS}
+        for name, cost in costs.items():
+            print(f"time per step, SAC-AE's order / previous order, {name:12s} {cost:.3f}x")
+        report.update(samples=samples, steps_per_second=results, time_ratio_sac_ae_over_previous=costs)
+        output = args.output or results_dir / f"update_throughput_actor_pass_{device.split(':')[0]}.json"
+    elif args.compile:
         methods = [name for name in args.methods.split(",") if name]
         variants = [f"{name}/{mode}" for name in methods for mode in ("eager", "compiled")]
         samples, results, warmup_seconds = measure(variants, args, device)
