@@ -44,6 +44,7 @@ def build(name: str, compile: bool | dict, **overrides) -> SAC:
         buffer_size=500,
         seed=0,
         compile=compile,
+        initial_burst=False,  # six steps, both variants of the step (the burst is one variant many times)
         **overrides,
     )
     model.learn(LEARNING_STARTS)  # collection only: SB3 trains once num_timesteps > learning_starts
