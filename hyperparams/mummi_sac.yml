@@ -1,7 +1,8 @@
-# MuMMI's objective on SAC (Chen et al. 2021: product-of-experts fusion, InfoNCE between the predicted next state and
-# each modality's expert of the next observation; sb3_mib/baselines/mummi_sac.py says how it differs from MuMMI's
-# Dreamer-based original). SAC-AE's SAC with MIB's settings (SPEC section 3), plus MuMMI's loss trained by its own
-# Adam at MIB's rate.
+# MuMMI's objective on SAC (Chen et al. 2021: Gaussian experts fused by a product of experts into a stochastic joint
+# state, a KL to a learned one-step prior with free nats, and an InfoNCE between the joint state and each modality's
+# expert of the same observation; sb3_mib/baselines/mummi_sac.py says what it keeps, adapts and drops of MuMMI's
+# Dreamer-based original). SAC-AE's SAC with MIB's settings (SPEC section 3), on the joint state, plus MuMMI's loss
+# trained by its own Adam at MIB's rate.
 # Used by `python -m rl_zoo3.train --algo mummi_sac` and `python -m sb3_mib.train --algo mummi_sac`.
 #
 # n_timesteps counts AGENT steps (SB3's total_timesteps); the paper counts ENVIRONMENT steps = agent steps x action_repeat.
@@ -22,6 +23,9 @@ mummi_sac_defaults: &mummi_sac
   image_pad: 4                # random shift, as MIB's pipeline (see mummi_sac.py)
   mummi_learning_rate: 0.0001 # MuMMI optimizer (Adam), MIB's rate
   contrastive_coef: 1.0       # weight of the InfoNCE terms (MuMMI's for images)
+  kl_coef: 1.0                # weight of the KL to the prior (MuMMI's kl_scale)
+  free_nats: 3.0              # MuMMI's: the batch-mean KL is clamped from below at 3 nats
+  contrastive_temperature: 0.2  # on squared distances between unit codes (SimCLR's 0.1 on the cosine)
   callback:
     - sb3_mib.callbacks.ProgressCSVCallback
 

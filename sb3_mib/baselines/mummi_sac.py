@@ -1,52 +1,97 @@
-"""MuMMI's objective (Chen et al., ICRA 2021, "Multi-Modal Mutual Information Training") on SAC, as a baseline.
+"""MuMMI (Chen, Lee and Soh, ICRA 2021, "Multi-Modal Mutual Information (MuMMI) Training for Robust Self-Supervised
+Deep Reinforcement Learning") on SAC, as a baseline: MuMMI's representation objective, without its world model.
 
-MuMMI's representation, as in its official code (``mummi.py``, ``models.py``), with our encoders:
+What MuMMI's code trains (``clear-nus/MuMMI``: ``mummi.py``'s ``CMDreamer._train``, ``models.py``, ``config.py``):
+one Gaussian expert per modality (``Embed2prob``: an MLP on the modality's code, std = softplus + 0.1), fused by
+a weighted mean of the experts' means with weights 1/sigma and a 0.01 in the denominator (its "product of
+experts"); the fused code enters an RSSM whose stochastic posterior q(s_t | h_t, e_t) is held to the prior
+p(s_t | s_{t-1}, a_{t-1}) by a KL with 3 free nats (``tf.maximum`` of the KL's batch mean, ``kl_scale`` 1); and,
+instead of reconstructing the observations, an InfoNCE per modality between ``z2embed`` (Linear + ReLU) of the
+latent state of step t and that modality's expert mean at the SAME step t, with the "mse" kernel
+``h = -||z - x||^2`` on raw codes, every other step of the B x T sequence batch as a negative, weights 1 (image,
+depth) and 0.001 (touch). Both sides of the contrast carry gradient, and one Adam trains encoders, experts, RSSM
+and ``z2embed``. Its agent reads the posterior's features ``[stoch, deter]``, the stochastic part a sample.
 
-    c_t^m = e_m(o_t^m)                         per-modality encoders (MIB's ConvEncoder / VectorEncoder)
-    (mu_m, sigma_m) = expert_m(c_t^m)          an MLP per modality, sigma = softplus + 0.1 ("Embed2prob")
-    j_t = sum_m (mu_m / sigma_m) / (sum_m 1 / sigma_m + 0.01)      product-of-experts fusion (MuMMI's "basic" PoE,
-                                                                    weights 1/sigma; 0.01 acts as a zero-mean prior)
-    s_{t+1} = P(j_t, a_t)                      a transition MLP, the one-step stand-in for MuMMI's recurrent latent state
-    L = - sum_m InfoNCE( g(s_{t+1}), mu_m(o_{t+1}) )     g: Linear + ReLU ("z2embed"); the mse kernel
-          h[b, l] = -|| g(s_{t+1})[b] - mu_m(o_{t+1})[l] ||^2, the B - 1 other next observations as negatives
+Ours, on the transitions (o_t, a_t, o_{t+1}) of a minibatch:
 
-SAC's actor and critic take j_t; the critic loss and L train the encoders and the experts (L, with P and g, by its
-own Adam at MIB's rate 1e-4); the actor loss trains no encoder parameter (it reads j_t detached, or its own copy
-of the encoder above the tied convs with ``actor_encoder="sac_ae"``). Random shift (pad 4) as in MIB's pipeline; the keys are
-the online experts on the first of the K shifted copies of o_{t+1} that the TD target reads.
+    c^m = e_m(o^m)                                 per-modality encoders (SAC-AE's ConvEncoder, MIB's VectorEncoder)
+    (mu_m, sigma_m) = expert_m(c^m)                Gaussian experts, sigma = softplus + 0.1      (MuMMI's Embed2prob)
+                                                   mu_m layer-normalised, without a gain: |mu_m| = sqrt(latent_dim)
+    e = sum_m (mu_m / sigma_m) / (sum_m 1 / sigma_m + 0.01)                   MuMMI's product of experts, as it is
+    q(s | o) = N(m_q(e), softplus + 0.1)           the posterior: the stochastic joint state SAC reads
+    p(s_{t+1} | s_t, a_t) = N(m_p(s_t, a_t), softplus + 0.1)                  the learned one-step prior
 
-Why this task. MuMMI contrasts g(latent state) with the experts of the step the state describes. That state is its
-RSSM's posterior: the deterministic part comes from the previous state and action through a GRU, and the stochastic
-part, which does see the fused code, is held near the prior p(s_t | s_{t-1}, a_{t-1}) by the KL term (3 free nats),
-so the state is mostly a prediction from the past and the action that each expert must agree with. Our first version
-contrasted g(j_t) with the mu_m that j_t averages: the query contained its keys, and on Hurdle Walker Walk the
-proprio term reached 92-94% accuracy (batch 128, seeds 0 and 1) within 1000 updates, an easy match, since j_t is
-computed from its keys. Here the query is a prediction from the current code and the action, as the RSSM's prior (so
-P takes a_t), and the keys are the experts of the next observation, which the query has not seen (the same probe:
-38-42% after 1000 updates).
+    L = kl_coef * max( mean_b KL( q(s_{t+1} | o_{t+1}) || p(s_{t+1} | s_t, a_t) ), free_nats )
+        + contrastive_coef * sum_m w_m * InfoNCE( g(s_{t+1}), mu_m(o_{t+1}) ),   s_t ~ q(. | o_t), s_{t+1} ~ q(. | o_{t+1})
 
-Why online keys. In MuMMI the InfoNCE's gradient reaches the experts' means (its world model has no target network):
-the mse kernel pulls every modality's expert towards one shared predicted code, the consistency between modalities
-that is MuMMI's point. With the EMA target encoder's experts as keys (as MIB's and DB's InfoNCE) the experts would
-be trained through the query only; in our probe the task was then learned far more slowly (Hurdle Walker Walk, 1000
-updates, seed 0: 7% proprio accuracy against 38%, and the proprio InfoNCE above its chance value log B). The cost:
-one more pass of the encoders, forward and backward, over B next observations.
+    h_m[b, l] = -|| g(s_{t+1})[b] / |g(s_{t+1})[b]| - mu_m(o_{t+1})[l] / |mu_m(o_{t+1})[l]| ||^2 / temperature
 
-What remains different from MuMMI's original (Dreamer-based, TensorFlow, which the paper ran): no world model. The
-prediction is one step from j_t, whose only memory is the frame stack, not a recurrent state over 50-step sequences;
-it is deterministic (no stochastic state, no KL to a prior, so none of the posterior's few nats about the current
-step); there is no reward prediction (the critic's TD loss stands in for it), and the actor and critic are SAC on
-j_t rather than learned in imagination from the latent state. MuMMI's negatives are all B x T steps
-of its sequences (neighbouring steps of one episode among them); ours are the minibatch's other transitions. MuMMI's
-masks for missing modalities (its flags) are absent, and its per-modality weights of the InfoNCE (0.001 for touch)
-become one weight for all, ``contrastive_coef``. Its kernels are "mse" (the one it trains with, kept here) and
-"bilinear" (a plain dot product).
+g is MuMMI's ``z2embed`` (Linear + ReLU). The query and its keys come from the same observation o_{t+1}: MuMMI's
+contrast, which asks the joint state to agree with every modality's expert. The B - 1 other next observations of
+the minibatch are the negatives. The KL links the two steps: the prior reads s_t, the critic's own features of o_t.
+o_{t+1} goes once more through the online encoders, forward and backward (MuMMI's keys have gradient).
+
+Kept: the experts and their std floor, the 1/sigma fusion with its 0.01, the softplus + 0.1 posterior and prior,
+the KL of the posterior to a learned prior with MuMMI's free nats (3, clamping the batch mean) and scale (1), the
+"mse" kernel between z2embed(state) and each expert's mean of the same step, gradients on both sides, the ELU of
+its RSSM and the ReLU of its experts and z2embed.
+
+Adapted:
+
+- No recurrent state. The transition data give o_t, a_t, o_{t+1}, so the posterior is q(s | o), from the fused code
+  alone (MuMMI's also reads its GRU's deterministic state h_t), and the prior is one step, p(s_{t+1} | s_t, a_t),
+  an MLP where MuMMI's has its GRU. The frame stack is the only memory, and the whole state pays the KL (MuMMI's
+  deterministic part, which carries what the past predicts, pays none).
+- What SAC reads (``PoEExtractor.forward``): the posterior's sample in training mode, the posterior's mean in eval
+  mode. MuMMI's agent reads ``[stoch, deter]`` with ``stoch`` a sample, and ``stoch`` is the only part of it that
+  sees the current observation, so the critic and the actor's updates read a reparameterised sample of s_t, whose
+  noise and KL are what make it MuMMI's state and not a plain fused code. Acting (SB3's ``predict``, with the
+  policy in eval mode) and the TD target (the target encoder, which the engine keeps in eval mode) read the mean,
+  so that deterministic evaluation is deterministic and the target has no extra noise.
+- Bounded codes. MuMMI scores raw codes, and nothing bounds them: once the positives are the nearest pairs,
+  multiplying every code by c > 1 multiplies every score by c^2 and lowers the loss with no new information. Here
+  the kernel divides queries and keys by their norms, so the loss is the same for any scale of either, and the
+  temperature (0.2 on squared distances between unit vectors: SimCLR's 0.1 on their cosine) sets the scores' range
+  in place of the codes' norms. The experts' means are also layer-normalised: without it the image expert's norm
+  grew tenfold in 1000 walker updates (1.1 to 11), which slows a normalised kernel's training of the code (its
+  gradient falls as 1 / norm), and on the tiny test env (learning rate 1e-3) the contrast learned far more slowly
+  (accuracy 0.07 image, 0.05 proprio after 1000 updates, against 0.14 and 0.32 with it, 0.12 and 0.36 with MuMMI's
+  raw kernel).
+  :func:`mse_scores` is MuMMI's kernel on raw codes; :func:`normalized_mse_scores` is what the loss uses. Logged
+  per step: ``mummi_query_norm``, ``mummi_key_norm_<key>`` and ``mummi_key_cosine_<key>`` (the mean cosine between
+  the codes of two observations: 1 when they have collapsed onto one direction).
+- Sizes: the state has 50 dimensions (the features every contender gives SAC; MuMMI's stochastic state has 30 and
+  its deterministic one 200), experts of 50 (MuMMI: 1024) on 1024 hidden units, posterior and prior 200 wide.
+- Per-modality weights: ``modality_weights`` (1 for every key unless given; MuMMI's 0.001 was for touch, a sparse
+  contact sensor, while our vectors hold the full proprioceptive state). Orthogonal initialisation (SAC-AE's) in
+  place of Keras's Glorot. Adam at MIB's rate 1e-4 (MuMMI's model learning rate is 6e-4) without its gradient
+  clipping at norm 30. Random shift (pad 4), as in MIB's pipeline; the contrast and the posterior read the first
+  shifted copy of o_{t+1}, the one the TD target reads.
+
+Dropped: the world model's reward head (the critic's TD loss trains the encoders instead) and its decoders (MuMMI
+builds them only for its image summaries), learning the actor and the value in imagination and the trajectory
+optimisation of its actions (SAC's actor and twin critic instead), the 50-step sequences (MuMMI's negatives include
+neighbouring steps of the same episode; ours are the minibatch's other transitions), and the masks of missing
+modalities (its flags; every modality is present here).
+
+Which frames the terms see: the query and the keys read the same frame stack of o_{t+1}, so the query is computed
+from its own keys, as in MuMMI; what keeps the match from being a copy is the KL, which lets s_{t+1} hold only a
+few nats that the prior does not predict. The prior reads s_t, from the stack of o_t, which shares two of its
+three frames with o_{t+1}. The critic trains the encoders through s_t, MuMMI's loss (with its own Adam) through both.
+
+How hard the task is (``benchmarks/mummi_probe.py``: Hurdle Walker Walk, ``learning.py``'s cpu-small settings,
+batch 64, chance 1/64): the accuracy is at chance at initialisation and still at chance after 1000 updates. During
+the engine's first burst of updates the experts' means collapse onto one direction per modality (mean cosine above
+0.98) and each InfoNCE settles at log B, the loss of scores that ignore the key; MuMMI's raw kernel on unbounded
+codes fares no better (its image keys collapse too, and both accuracies stay at chance). Without the KL
+(``kl_coef=0``) the task is easy (0.35 image, 0.90 proprio after 1000 updates, with a KL of 265 nats): the free
+nats are what make it hard. On the tiny test env the same loss is learned (``tests/test_mummi.py``).
 """
 
 from __future__ import annotations
 
-from collections.abc import Iterator, Sequence
-from typing import Any, ClassVar
+from collections.abc import Iterator, Mapping, Sequence
+from typing import Any, ClassVar, NamedTuple
 
 import torch as th
 from gymnasium import spaces
@@ -61,17 +106,86 @@ from sb3_mib import losses
 from sb3_mib.baselines.common import ConcatExtractor, ConcatPolicy, ConcatSAC
 from sb3_mib.encoders import sac_ae_weight_init
 
+# MuMMI's floor on every standard deviation (experts, posterior, prior): softplus(x) + 0.1.
+MIN_STD = 0.1
+
+
+def _softplus_std(pre_std: th.Tensor) -> th.Tensor:
+    return F.softplus(pre_std) + MIN_STD
+
+
+def gaussian_kl(mean_q: th.Tensor, std_q: th.Tensor, mean_p: th.Tensor, std_p: th.Tensor) -> th.Tensor:
+    """``KL( N(mean_q, std_q^2) || N(mean_p, std_p^2) )`` of diagonal Gaussians per sample, summed over dimensions.
+
+    In closed form: ``sum_d log(std_p / std_q) + (std_q^2 + (mean_q - mean_p)^2) / (2 std_p^2) - 1/2``.
+
+    :param mean_q: ``[B, D]`` the posterior's means
+    :param std_q: ``[B, D]`` the posterior's standard deviations
+    :param mean_p: ``[B, D]`` the prior's means
+    :param std_p: ``[B, D]`` the prior's standard deviations
+    :return: ``[B]``
+    """
+    variance_ratio = (std_q / std_p).pow(2)
+    squared_distance = ((mean_q - mean_p) / std_p).pow(2)
+    return 0.5 * (variance_ratio + squared_distance - 1.0 - th.log(variance_ratio)).sum(dim=-1)
+
+
+def mse_scores(queries: th.Tensor, keys: th.Tensor) -> th.Tensor:
+    """MuMMI's "mse" kernel on raw codes, ``h[b, l] = -|| queries[b] - keys[l] ||^2``, as ``[B, B]`` logits.
+
+    Written as MuMMI writes it, ``2 q.k - |q|^2 - |k|^2`` (no square root, so no undefined gradient at distance 0).
+    On raw codes its InfoNCE falls when the codes are scaled up; the loss uses :func:`normalized_mse_scores`.
+    """
+    return 2.0 * queries @ keys.T - queries.pow(2).sum(dim=1, keepdim=True) - keys.pow(2).sum(dim=1).unsqueeze(0)
+
+
+def normalized_mse_scores(queries: th.Tensor, keys: th.Tensor, temperature: float) -> th.Tensor:
+    """MuMMI's kernel on codes divided by their norms: ``-|| q/|q| - k/|k| ||^2 / temperature``, in ``[-4/T, 0]``.
+
+    The same for any positive scale of the queries or of the keys, so that the InfoNCE cannot fall by scaling.
+
+    :param queries: ``[B, D]``, here ``g(s_{t+1})``
+    :param keys: ``[B, D]``, here one expert's means on the same observations
+    :param temperature: divides the squared distances (0.2: SimCLR's 0.1 on the cosine similarity)
+    """
+    return mse_scores(F.normalize(queries, dim=1), F.normalize(keys, dim=1)) / temperature
+
+
+def _mean_pairwise_cosine(codes: th.Tensor) -> th.Tensor:
+    """The mean cosine between the codes of two different samples: 1 when they have collapsed onto one direction."""
+    unit = F.normalize(codes, dim=1)
+    batch = unit.shape[0]
+    return ((unit @ unit.T).sum() - (unit * unit).sum()) / (batch * (batch - 1))
+
+
+class JointState(NamedTuple):
+    """One pass of the experts and the posterior over a batch of observations."""
+
+    expert_means: th.Tensor
+    """``[n_modalities, B, latent_dim]``, in the order of ``PoEExtractor.modality_keys``: the contrast's keys."""
+    expert_stds: th.Tensor
+    """``[n_modalities, B, latent_dim]``."""
+    mean: th.Tensor
+    """``[B, state_dim]``, the posterior's mean."""
+    std: th.Tensor
+    """``[B, state_dim]``, the posterior's standard deviation."""
+
 
 class PoEExtractor(BaseFeaturesExtractor):
-    """Per-modality encoders and Gaussian experts fused by a product of experts: ``forward`` returns j_t.
+    """Per-modality encoders and Gaussian experts, MuMMI's product of experts, and the posterior q(s | o) over it.
+
+    ``forward`` returns the joint state s: a reparameterised sample of the posterior in training mode (what SAC's
+    updates read), its mean in eval mode (acting and the target encoder).
 
     :param observation_space: a ``spaces.Dict`` holding at least the keys named below
     :param image_keys: keys of uint8 channel-first images
     :param vector_keys: keys of 1-D vectors
-    :param latent_dim: size of each expert's Gaussian and of j_t (50)
-    :param encoder_feature_dim: size of each per-modality code c_t^m (50)
+    :param latent_dim: size of each expert's Gaussian and of the fused code e (50)
+    :param state_dim: size of the joint state s, the features SAC reads (50)
+    :param encoder_feature_dim: size of each per-modality code c^m (50)
     :param vector_hidden_dim: hidden width of the vector encoders (512)
     :param expert_hidden_dim: hidden width of each expert MLP (1024, as MuMMI's Embed2prob)
+    :param posterior_hidden_dim: hidden width of the posterior MLP (200, as MuMMI's RSSM)
     """
 
     def __init__(
@@ -80,14 +194,17 @@ class PoEExtractor(BaseFeaturesExtractor):
         image_keys: Sequence[str] = ("image",),
         vector_keys: Sequence[str] = ("proprio",),
         latent_dim: int = 50,
+        state_dim: int = 50,
         encoder_feature_dim: int = 50,
         vector_hidden_dim: int = 512,
         expert_hidden_dim: int = 1024,
+        posterior_hidden_dim: int = 200,
     ):
-        super().__init__(observation_space, latent_dim)
+        super().__init__(observation_space, state_dim)
         # The per-key encoders and their checks are the concatenation baselines' (their outputs are not concatenated).
         self.codes = ConcatExtractor(observation_space, image_keys, vector_keys, encoder_feature_dim, vector_hidden_dim)
         self.image_keys, self.vector_keys = self.codes.image_keys, self.codes.vector_keys
+        self.latent_dim, self.state_dim = latent_dim, state_dim
         self.experts = nn.ModuleDict(
             {
                 key: nn.Sequential(
@@ -96,15 +213,30 @@ class PoEExtractor(BaseFeaturesExtractor):
                 for key in self.codes.encoders
             }
         )
-        self.experts.apply(sac_ae_weight_init)
+        # MuMMI's obs1 (ELU) and obs2 layers, without the GRU state they also read.
+        self.posterior = nn.Sequential(
+            nn.Linear(latent_dim, posterior_hidden_dim), nn.ELU(), nn.Linear(posterior_hidden_dim, 2 * state_dim)
+        )
+        for module in (self.experts, self.posterior):
+            module.apply(sac_ae_weight_init)
+
+    @property
+    def modality_keys(self) -> tuple[str, ...]:
+        """The keys with an expert, in the order of the experts' outputs (image keys, then vector keys)."""
+        return tuple(self.codes.encoders)
 
     def expert_distributions(self, observations: dict[str, th.Tensor]) -> tuple[th.Tensor, th.Tensor]:
-        """Means and standard deviations of the per-modality experts, each ``[n_modalities, B, latent_dim]``."""
+        """Means and standard deviations of the per-modality experts, each ``[n_modalities, B, latent_dim]``.
+
+        The means are layer-normalised (zero mean and unit variance over their dimensions, no learned gain): the
+        contrast's keys and the product of experts' inputs stay bounded whatever the losses push them to.
+        """
         means, stds = [], []
         for key, encoder in self.codes.encoders.items():
             mean, pre_std = self.experts[key](encoder(observations[key])).chunk(2, dim=1)
-            means.append(mean)
-            stds.append(F.softplus(pre_std) + 0.1)
+            # Bounded codes: a LayerNorm without gain puts every mean on the sphere of radius sqrt(latent_dim).
+            means.append(F.layer_norm(mean, (self.latent_dim,)))
+            stds.append(_softplus_std(pre_std))
         return th.stack(means), th.stack(stds)
 
     @staticmethod
@@ -113,19 +245,31 @@ class PoEExtractor(BaseFeaturesExtractor):
         weights = 1.0 / stds
         return (weights * means).sum(dim=0) / (weights.sum(dim=0) + 0.01)
 
+    def infer(self, observations: dict[str, th.Tensor]) -> JointState:
+        """The experts and the posterior q(s | o) of a batch of observations, from one pass of the encoders."""
+        expert_means, expert_stds = self.expert_distributions(observations)
+        mean, pre_std = self.posterior(self.fuse(expert_means, expert_stds)).chunk(2, dim=1)
+        return JointState(expert_means, expert_stds, mean, _softplus_std(pre_std))
+
+    @staticmethod
+    def sample(mean: th.Tensor, std: th.Tensor) -> th.Tensor:
+        """A reparameterised sample of ``N(mean, std^2)``: its gradient reaches both."""
+        return mean + std * th.randn_like(std)
+
     def forward(self, observations: dict[str, th.Tensor]) -> th.Tensor:  # type: ignore[override]
-        """The fused code j_t."""
-        return self.fuse(*self.expert_distributions(observations))
+        """The joint state s: the posterior's sample in training mode, its mean in eval mode."""
+        state = self.infer(observations)
+        return self.sample(state.mean, state.std) if self.training else state.mean
 
 
 class MuMMIPolicy(ConcatPolicy):
-    """SAC-AE's actor and critic on the product-of-experts code j_t, plus MuMMI's transform g and a transition P.
+    """SAC-AE's actor and critic on MuMMI's joint state s, plus its one-step prior and its transform g (z2embed).
 
     :param observation_space: as :class:`~sb3_mib.baselines.common.ConcatPolicy`
     :param action_space: as :class:`~sb3_mib.baselines.common.ConcatPolicy`
     :param lr_schedule: as :class:`~sb3_mib.baselines.common.ConcatPolicy`
     :param features_extractor_class: the encoder class (:class:`PoEExtractor` or a subclass)
-    :param transition_hidden_dim: hidden width of the transition P (200, the width of MuMMI's RSSM)
+    :param transition_hidden_dim: hidden width of the prior p(s_{t+1} | s_t, a_t) (200, the width of MuMMI's RSSM)
     :param kwargs: :class:`~sb3_mib.baselines.common.ConcatPolicy`'s other arguments
     """
 
@@ -148,15 +292,17 @@ class MuMMIPolicy(ConcatPolicy):
     def _build(self, lr_schedule: Schedule) -> None:
         super()._build(lr_schedule)
         assert isinstance(self.encoder, PoEExtractor), "features_extractor_class must subclass PoEExtractor"
-        latent_dim = self.encoder.features_dim
-        # P: the one-step stand-in for the RSSM's prior, s_{t+1} from (j_t, a_t).
-        self.transition = nn.Sequential(
-            nn.Linear(latent_dim + get_action_dim(self.action_space), self.transition_hidden_dim),
-            nn.ReLU(),
-            nn.Linear(self.transition_hidden_dim, latent_dim),
+        state_dim, hidden = self.encoder.state_dim, self.transition_hidden_dim
+        # MuMMI's img1 (ELU), GRU, img2 (ELU) and img3 layers, with a dense layer where the GRU carried its memory.
+        self.prior = nn.Sequential(
+            nn.Linear(state_dim + get_action_dim(self.action_space), hidden),
+            nn.ELU(),
+            nn.Linear(hidden, hidden),
+            nn.ELU(),
+            nn.Linear(hidden, 2 * state_dim),
         )
-        self.joint_transform = nn.Sequential(nn.Linear(latent_dim, latent_dim), nn.ReLU())  # MuMMI's z2embed
-        for module in (self.transition, self.joint_transform):
+        self.joint_transform = nn.Sequential(nn.Linear(state_dim, self.encoder.latent_dim), nn.ReLU())  # MuMMI's z2embed
+        for module in (self.prior, self.joint_transform):
             module.apply(sac_ae_weight_init)
 
     def _get_constructor_parameters(self) -> dict[str, Any]:
@@ -164,32 +310,40 @@ class MuMMIPolicy(ConcatPolicy):
         data.update(transition_hidden_dim=self.transition_hidden_dim)
         return data
 
-    def contrastive_queries(self, features: th.Tensor, actions: th.Tensor) -> th.Tensor:
-        """MuMMI's queries ``g(P(j_t, a_t))``, ``[B, latent_dim]``.
+    def prior_distribution(self, states: th.Tensor, actions: th.Tensor) -> tuple[th.Tensor, th.Tensor]:
+        """Mean and standard deviation of the prior ``p(s_{t+1} | s_t, a_t)``, each ``[B, state_dim]``.
 
-        :param features: ``[B, latent_dim]`` the fused codes j_t
+        :param states: ``[B, state_dim]`` the joint states s_t (samples, as MuMMI's prior reads its previous sample)
         :param actions: ``[B, action_dim]`` the actions taken (scaled to [-1, 1], as the replay buffer holds them)
         """
-        return self.joint_transform(self.transition(th.cat([features, actions], dim=1)))
+        mean, pre_std = self.prior(th.cat([states, actions], dim=1)).chunk(2, dim=1)
+        return mean, _softplus_std(pre_std)
+
+    def contrastive_queries(self, states: th.Tensor) -> th.Tensor:
+        """MuMMI's queries ``g(s)`` (z2embed: Linear + ReLU), ``[B, latent_dim]``, to contrast with the experts' means.
+
+        :param states: ``[B, state_dim]`` joint states
+        """
+        return self.joint_transform(states)
 
     def representation_parameters(self) -> Iterator[nn.Parameter]:
-        """What MuMMI's loss trains: the encoders, the experts, the transition P and the transform g."""
+        """What MuMMI's loss trains: the encoders, the experts, the posterior, the prior and the transform g."""
         yield from self.encoder.parameters()
-        yield from self.transition.parameters()
+        yield from self.prior.parameters()
         yield from self.joint_transform.parameters()
 
 
-def mse_scores(queries: th.Tensor, keys: th.Tensor) -> th.Tensor:
-    """MuMMI's "mse" kernel: ``h[b, l] = -|| queries[b] - keys[l] ||^2`` as ``[B, B]`` logits."""
-    return -th.cdist(queries, keys).pow(2)
-
-
 class MuMMISAC(ConcatSAC):
-    """SAC on MuMMI's product-of-experts code, with MuMMI's InfoNCE between the predicted next state and each expert.
+    """SAC on MuMMI's stochastic joint state, trained with MuMMI's KL and per-modality InfoNCE (module docstring).
 
     :param policy: the policy (``"MuMMIPolicy"``)
     :param env: the training env
     :param contrastive_coef: weight of the InfoNCE terms (1, MuMMI's weight for images and depth)
+    :param kl_coef: weight of the KL of the posterior to the prior (1, MuMMI's ``kl_scale``)
+    :param free_nats: the batch-mean KL below which the KL term is constant, so without gradient (3, MuMMI's)
+    :param contrastive_temperature: divides the kernel's squared distances between unit codes (0.2)
+    :param modality_weights: per-key weights of the InfoNCE terms, on top of ``contrastive_coef``; keys left out
+        weigh 1 (MuMMI: 0.001 for touch)
     :param mummi_learning_rate: learning rate of the MuMMI optimizer (Adam; 1e-4, MIB's)
     :param image_pad: random-shift padding in pixels (4)
     :param kwargs: :class:`~sb3_mib.baselines.common.ConcatSAC`'s other arguments
@@ -204,18 +358,42 @@ class MuMMISAC(ConcatSAC):
         policy: str | type[MuMMIPolicy],
         env: GymEnv | str,
         contrastive_coef: float = 1.0,
+        kl_coef: float = 1.0,
+        free_nats: float = 3.0,
+        contrastive_temperature: float = 0.2,
+        modality_weights: Mapping[str, float] | None = None,
         mummi_learning_rate: float = 1e-4,
         image_pad: int = 4,
         **kwargs: Any,
     ):
-        if contrastive_coef < 0:
-            raise ValueError(f"contrastive_coef must be >= 0, got {contrastive_coef}.")
-        self.contrastive_coef = contrastive_coef
+        if min(contrastive_coef, kl_coef, free_nats) < 0:
+            raise ValueError(
+                f"contrastive_coef, kl_coef and free_nats must be >= 0, got {contrastive_coef}, {kl_coef}, {free_nats}."
+            )
+        if contrastive_temperature <= 0:
+            raise ValueError(f"contrastive_temperature must be > 0, got {contrastive_temperature}.")
+        if modality_weights is not None and min(modality_weights.values(), default=0.0) < 0:
+            raise ValueError(f"modality_weights must be >= 0, got {dict(modality_weights)}.")
+        self.contrastive_coef, self.kl_coef, self.free_nats = contrastive_coef, kl_coef, free_nats
+        self.contrastive_temperature = contrastive_temperature
+        self.modality_weights = None if modality_weights is None else dict(modality_weights)
         self.mummi_learning_rate = mummi_learning_rate
         super().__init__(policy, env, image_pad=image_pad, **kwargs)
 
+    def _setup_model(self) -> None:
+        super()._setup_model()
+        unknown = set(self.modality_weights or {}) - set(self.policy.encoder.modality_keys)
+        if unknown:
+            raise ValueError(
+                f"modality_weights names keys without an expert: {sorted(unknown)}; "
+                f"the experts are {list(self.policy.encoder.modality_keys)}."
+            )
+
     def _make_representation_optimizer(self) -> th.optim.Optimizer:
         return th.optim.Adam(self.policy.representation_parameters(), lr=self.mummi_learning_rate)
+
+    def _modality_weight(self, key: str) -> float:
+        return 1.0 if self.modality_weights is None else float(self.modality_weights.get(key, 1.0))
 
     def _representation_loss(
         self,
@@ -225,17 +403,30 @@ class MuMMISAC(ConcatSAC):
         next_target_features: th.Tensor,
         metrics: dict[str, th.Tensor],
     ) -> th.Tensor:
-        """``contrastive_coef * sum_m InfoNCE(g(P(j_t, a_t)), mu_m(o_{t+1}))``, mse kernel, first augmented copy."""
-        policy = self.policy
+        """MuMMI's loss of the module docstring on one minibatch: the KL of q(s_{t+1} | o_{t+1}) to
+        p(s_{t+1} | s_t, a_t) with free nats, and per modality the InfoNCE of g(s_{t+1}) against mu_m(o_{t+1}).
+
+        ``features`` are the critic's s_t (a sample in training mode); o_{t+1} (its first shifted copy) goes through
+        the online encoder once more, with gradient, for the posterior, its sample and the experts' means.
+        """
+        policy, encoder = self.policy, self.policy.encoder
         batch = actions.shape[0]
-        # The online experts, with gradient: the mse kernel pulls each one towards the shared prediction (MuMMI's point).
-        next_means, _ = policy.encoder.expert_distributions({key: value[:batch] for key, value in next_inputs.items()})
-        queries = policy.contrastive_queries(features, actions)
-        scores = [mse_scores(queries, means) for means in next_means]
-        info_nce = th.stack([losses.info_nce_from_scores(score) for score in scores])
-        loss = self.contrastive_coef * info_nce.sum()
-        for key, value, score in zip(policy.encoder.codes.encoders, info_nce, scores, strict=True):
-            metrics[f"mummi_info_nce_{key}"] = value.detach()
-            metrics[f"mummi_info_nce_accuracy_{key}"] = losses.contrastive_accuracy(score.detach())
+        next_state = encoder.infer({key: value[:batch] for key, value in next_inputs.items()})
+        prior_mean, prior_std = policy.prior_distribution(features, actions)
+        kl = gaussian_kl(next_state.mean, next_state.std, prior_mean, prior_std).mean()
+        loss = self.kl_coef * kl.clamp(min=self.free_nats)  # MuMMI's tf.maximum(mean KL, free_nats)
+        queries = policy.contrastive_queries(encoder.sample(next_state.mean, next_state.std))
+        for key, means in zip(encoder.modality_keys, next_state.expert_means, strict=True):
+            scores = normalized_mse_scores(queries, means, self.contrastive_temperature)
+            info_nce = losses.info_nce_from_scores(scores)
+            loss = loss + self.contrastive_coef * self._modality_weight(key) * info_nce
+            metrics[f"mummi_info_nce_{key}"] = info_nce.detach()
+            metrics[f"mummi_info_nce_accuracy_{key}"] = losses.contrastive_accuracy(scores.detach())
+            metrics[f"mummi_key_norm_{key}"] = means.detach().norm(dim=1).mean()
+            metrics[f"mummi_key_cosine_{key}"] = _mean_pairwise_cosine(means.detach())
+        metrics["mummi_query_norm"] = queries.detach().norm(dim=1).mean()
+        metrics["mummi_kl"] = kl.detach()
+        metrics["mummi_state_norm"] = next_state.mean.detach().norm(dim=1).mean()
+        metrics["mummi_state_std"] = next_state.std.detach().mean()
         metrics["mummi_loss"] = loss.detach()
         return loss
