@@ -266,7 +266,7 @@ def test_db_target_projection_head_moves_with_the_target_encoder():
     assert all(not p.requires_grad for p in policy.projection_head_target.parameters())
 
 
-def test_mummi_features_are_the_product_of_experts():
+def test_mummi_features_are_the_joint_state_over_the_product_of_experts():
     means = th.tensor([[[1.0, 0.0]], [[3.0, 2.0]]])  # [modality, batch, latent]
     stds = th.tensor([[[1.0, 1.0]], [[0.5, 1.0]]])
     # Weights 1/sigma: (1 * 1 + 2 * 3) / (1 + 2 + 0.01) and (0 + 2) / (1 + 1 + 0.01).
@@ -276,17 +276,19 @@ def test_mummi_features_are_the_product_of_experts():
     obs = {"image": th.rand(4, 9, 16, 16), "proprio": th.randn(4, 4)}
     means, stds = encoder.expert_distributions(obs)
     assert means.shape == stds.shape == (2, 4, 8) and bool((stds >= 0.1).all())
-    assert th.equal(encoder(obs), PoEExtractor.fuse(means, stds))
-    assert model.policy.actor.latent_pi[0].in_features == 8  # the actor takes j_t
+    encoder.eval()  # acting reads the posterior's mean; the updates read its sample
+    assert th.equal(encoder(obs), encoder.infer(obs).mean)
+    assert model.policy.actor.latent_pi[0].in_features == encoder.features_dim  # the actor takes the joint state
 
 
-def test_mummi_loss_is_the_weighted_sum_of_its_per_expert_infonce_terms():
+def test_mummi_loss_is_the_kl_with_free_nats_plus_the_weighted_infonce_terms():
     queries, keys = th.tensor([[0.0, 0.0], [1.0, 1.0]]), th.tensor([[0.0, 1.0], [1.0, 1.0]])
     assert th.allclose(mse_scores(queries, keys), -th.tensor([[1.0, 2.0], [1.0, 0.0]]))
     model = filled(make_tiny("mummi_sac", contrastive_coef=0.5))
     model.train(gradient_steps=1, batch_size=BATCH)
     values = model.logger.name_to_value
-    expected = 0.5 * (values["train/mummi_info_nce_image"] + values["train/mummi_info_nce_proprio"])
+    info_nce = values["train/mummi_info_nce_image"] + values["train/mummi_info_nce_proprio"]
+    expected = max(values["train/mummi_kl"], 3.0) + 0.5 * info_nce  # kl_coef 1, MuMMI's 3 free nats
     assert values["train/mummi_loss"] == pytest.approx(expected, rel=1e-5)
 
 
