@@ -15,8 +15,10 @@ minibatch's ``batch_size`` (chance: 1 / batch_size); ``key_cosine_<key>`` is the
 observations' codes (1: collapsed onto one direction). A task that the state solves by copying its keys would be
 near 1 within 1000 updates (the issue asks for below 0.5 after 1000 updates, near chance at the start).
 
-Seed 0 (``results/mummi_probe.json``): at chance throughout (0.018 image, 0.016 proprio after 1000 updates, chance
-0.016), the experts' means collapsed (cosine 0.996, 0.983); with ``--params kl_coef:0.0``, 0.35 and 0.90.
+With the default KL weight 0.1: seed 0 (``results/mummi_probe.json``) 0.016 and 0.010 at initialisation, 0.11
+(image) and 0.46 (proprio) after 1000 updates; seed 1 (``results/mummi_probe_seed1.json``, ``--seed 1``) 0.09 and
+0.52. With MuMMI's weight (``--params kl_coef:1.0``) the experts' means collapse (cosine 0.996, 0.983) and both stay
+at chance (0.018, 0.016); without the KL (``--params kl_coef:0.0``) 0.35 and 0.90.
 
 Prints a table and writes ``benchmarks/results/mummi_probe.json`` (``--out``).
 """

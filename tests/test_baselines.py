@@ -288,7 +288,7 @@ def test_mummi_loss_is_the_kl_with_free_nats_plus_the_weighted_infonce_terms():
     model.train(gradient_steps=1, batch_size=BATCH)
     values = model.logger.name_to_value
     info_nce = values["train/mummi_info_nce_image"] + values["train/mummi_info_nce_proprio"]
-    expected = max(values["train/mummi_kl"], 3.0) + 0.5 * info_nce  # kl_coef 1, MuMMI's 3 free nats
+    expected = model.kl_coef * max(values["train/mummi_kl"], 3.0) + 0.5 * info_nce  # MuMMI's 3 free nats
     assert values["train/mummi_loss"] == pytest.approx(expected, rel=1e-5)
 
 

@@ -32,9 +32,9 @@ the minibatch are the negatives. The KL links the two steps: the prior reads s_t
 o_{t+1} goes once more through the online encoders, forward and backward (MuMMI's keys have gradient).
 
 Kept: the experts and their std floor, the 1/sigma fusion with its 0.01, the softplus + 0.1 posterior and prior,
-the KL of the posterior to a learned prior with MuMMI's free nats (3, clamping the batch mean) and scale (1), the
-"mse" kernel between z2embed(state) and each expert's mean of the same step, gradients on both sides, the ELU of
-its RSSM and the ReLU of its experts and z2embed.
+the KL of the posterior to a learned prior with MuMMI's free nats (3, clamping the batch mean; its weight is
+adapted, see below), the "mse" kernel between z2embed(state) and each expert's mean of the same step, gradients on
+both sides, the ELU of its RSSM and the ReLU of its experts and z2embed.
 
 Adapted:
 
@@ -79,13 +79,15 @@ from its own keys, as in MuMMI; what keeps the match from being a copy is the KL
 few nats that the prior does not predict. The prior reads s_t, from the stack of o_t, which shares two of its
 three frames with o_{t+1}. The critic trains the encoders through s_t, MuMMI's loss (with its own Adam) through both.
 
-How hard the task is (``benchmarks/mummi_probe.py``: Hurdle Walker Walk, ``learning.py``'s cpu-small settings,
-batch 64, chance 1/64): the accuracy is at chance at initialisation and still at chance after 1000 updates. During
-the engine's first burst of updates the experts' means collapse onto one direction per modality (mean cosine above
-0.98) and each InfoNCE settles at log B, the loss of scores that ignore the key; MuMMI's raw kernel on unbounded
-codes fares no better (its image keys collapse too, and both accuracies stay at chance). Without the KL
-(``kl_coef=0``) the task is easy (0.35 image, 0.90 proprio after 1000 updates, with a KL of 265 nats): the free
-nats are what make it hard. On the tiny test env the same loss is learned (``tests/test_mummi.py``).
+The KL's weight, 0.1 (``kl_coef``; MuMMI's ``kl_scale`` is 1). Here the whole state pays the KL, where MuMMI's pays
+it only on its 30 stochastic dimensions beside 200 deterministic ones that carry the past for free. With MuMMI's
+weight of 1 the contrast collapses on the walker (``benchmarks/mummi_probe.py``: Hurdle Walker Walk, cpu-small
+settings, batch 64, chance 1/64, seed 0): within the first 100 updates the experts' means collapse onto one
+direction per modality (mean cosine 0.99), every InfoNCE sits at log B and the accuracy stays at chance after 1000
+updates, with or without the engine's first burst; MuMMI's raw kernel on unbounded codes collapses too. Without the
+KL (``kl_coef=0``) the task is nearly a copy (0.35 image, 0.90 proprio after 1000 updates, a KL of 265 nats). At
+0.1 it is a real task: at chance at initialisation, then after 1000 updates 0.11 image and 0.46 proprio (seed 0),
+0.09 and 0.52 (seed 1), with a KL of 7 to 9 nats. On the tiny test env the loss is learned at every weight (``tests/test_mummi.py``).
 """
 
 from __future__ import annotations
@@ -339,7 +341,8 @@ class MuMMISAC(ConcatSAC):
     :param policy: the policy (``"MuMMIPolicy"``)
     :param env: the training env
     :param contrastive_coef: weight of the InfoNCE terms (1, MuMMI's weight for images and depth)
-    :param kl_coef: weight of the KL of the posterior to the prior (1, MuMMI's ``kl_scale``)
+    :param kl_coef: weight of the KL of the posterior to the prior (0.1; MuMMI's ``kl_scale`` is 1, with which our
+        whole-state KL collapses the contrast: see the module docstring)
     :param free_nats: the batch-mean KL below which the KL term is constant, so without gradient (3, MuMMI's)
     :param contrastive_temperature: divides the kernel's squared distances between unit codes (0.2)
     :param modality_weights: per-key weights of the InfoNCE terms, on top of ``contrastive_coef``; keys left out
@@ -358,7 +361,7 @@ class MuMMISAC(ConcatSAC):
         policy: str | type[MuMMIPolicy],
         env: GymEnv | str,
         contrastive_coef: float = 1.0,
-        kl_coef: float = 1.0,
+        kl_coef: float = 0.1,
         free_nats: float = 3.0,
         contrastive_temperature: float = 0.2,
         modality_weights: Mapping[str, float] | None = None,
