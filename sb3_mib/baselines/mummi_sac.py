@@ -87,7 +87,8 @@ direction per modality (mean cosine 0.99), every InfoNCE sits at log B and the a
 updates, with or without the engine's first burst; MuMMI's raw kernel on unbounded codes collapses too. Without the
 KL (``kl_coef=0``) the task is nearly a copy (0.35 image, 0.90 proprio after 1000 updates, a KL of 265 nats). At
 0.1 it is a real task: at chance at initialisation, then after 1000 updates 0.11 image and 0.46 proprio (seed 0),
-0.09 and 0.52 (seed 1), with a KL of 7 to 9 nats. On the tiny test env the loss is learned at every weight (``tests/test_mummi.py``).
+0.09 and 0.52 (seed 1), with a KL of 7 to 9 nats. On the tiny test env the loss is learned at every weight
+(``tests/test_mummi.py``).
 """
 
 from __future__ import annotations
