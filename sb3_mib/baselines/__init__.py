@@ -3,7 +3,8 @@
 - :class:`VanillaSAC` (``vanilla_sac``): concatenated image and proprio codes, encoders trained by the critic alone.
 - :class:`DrQSAC` (``drq_sac``): the same with DrQ's random shift and K = M = 2 target/Q averaging.
 - :class:`DBSAC` (``db_sac``): the same plus the Dynamic Bottleneck loss on the concatenated codes.
-- :class:`MuMMISAC` (``mummi_sac``): MuMMI's product-of-experts fusion and InfoNCE objective, on SAC (no world model).
+- :class:`MuMMISAC` (``mummi_sac``): MuMMI's stochastic product-of-experts state, its KL to a one-step prior and its
+  InfoNCE between the state and each modality's expert of the same observation, on SAC (no world model).
 - :mod:`sb3_mib.baselines.registry`: MIB, its ablations and these baselines by name.
 """
 
