@@ -32,7 +32,6 @@ import pytest
 import torch as th
 from conftest import NoisyImageEnv
 from stable_baselines3.common.logger import configure
-from stable_baselines3.common.type_aliases import DictReplayBufferSamples
 from torch import nn
 
 from sb3_mib.baselines import VanillaSAC
@@ -172,7 +171,8 @@ def test_vanilla_sac_steps_as_sac_ae(optimizer, lr, one_torch_thread):
         model.train(gradient_steps=1, batch_size=BATCH)
         th.manual_seed(100 + step)
         not_done = 1 - data.dones
-        reference.update(data.observations["image"].float(), data.actions, data.rewards, _next_image(data), not_done, step)
+        obs, next_obs = data.observations["image"].float(), data.next_observations["image"].float()
+        reference.update(obs, data.actions, data.rewards, next_obs, not_done, step)
 
     ours, theirs = our_tensors(model.policy, model.log_ent_coef), reference.tensors()
     for key, value in theirs.items():
@@ -183,7 +183,3 @@ def test_vanilla_sac_steps_as_sac_ae(optimizer, lr, one_torch_thread):
         assert difference <= 1e-3 * moved + rounding, f"{key}: off by {difference:.3g}, moved {moved:.3g}"
     moved_groups = [key for key in theirs if not th.equal(theirs[key], start[key])]
     assert any(k.startswith("actor_head") for k in moved_groups) and any(k.startswith("target_q") for k in moved_groups)
-
-
-def _next_image(data: DictReplayBufferSamples) -> th.Tensor:
-    return data.next_observations["image"].float()
