@@ -58,7 +58,8 @@ Adapted:
   (accuracy 0.07 image, 0.05 proprio after 1000 updates, against 0.14 and 0.32 with it, 0.12 and 0.36 with MuMMI's
   raw kernel).
   :func:`mse_scores` is MuMMI's kernel on raw codes; :func:`normalized_mse_scores` is what the loss uses. Logged
-  per step: ``mummi_query_norm``, ``mummi_key_norm_<key>`` and ``mummi_key_cosine_<key>`` (the mean cosine between
+  per step: ``mummi_query_norm``, ``mummi_key_norm_<key>`` (before the layer norm, which fixes it at sqrt(50)) and
+  ``mummi_key_cosine_<key>`` (the mean cosine between
   the codes of two observations: 1 when they have collapsed onto one direction).
 - Sizes: the state has 50 dimensions (the features every contender gives SAC; MuMMI's stochastic state has 30 and
   its deterministic one 200), experts of 50 (MuMMI: 1024) on 1024 hidden units, posterior and prior 200 wide.
@@ -172,6 +173,9 @@ class JointState(NamedTuple):
     """``[B, state_dim]``, the posterior's mean."""
     std: th.Tensor
     """``[B, state_dim]``, the posterior's standard deviation."""
+    raw_expert_means: th.Tensor
+    """``[n_modalities, B, latent_dim]``, the experts' means before their layer norm (whose norms are logged: after
+    it every mean has norm sqrt(latent_dim))."""
 
 
 class PoEExtractor(BaseFeaturesExtractor):
@@ -228,19 +232,24 @@ class PoEExtractor(BaseFeaturesExtractor):
         """The keys with an expert, in the order of the experts' outputs (image keys, then vector keys)."""
         return tuple(self.codes.encoders)
 
+    def _raw_experts(self, observations: dict[str, th.Tensor]) -> tuple[th.Tensor, th.Tensor]:
+        """The experts' means before their layer norm and their standard deviations, ``[n_modalities, B, latent_dim]``."""
+        means, stds = [], []
+        for key, encoder in self.codes.encoders.items():
+            mean, pre_std = self.experts[key](encoder(observations[key])).chunk(2, dim=1)
+            means.append(mean)
+            stds.append(_softplus_std(pre_std))
+        return th.stack(means), th.stack(stds)
+
     def expert_distributions(self, observations: dict[str, th.Tensor]) -> tuple[th.Tensor, th.Tensor]:
         """Means and standard deviations of the per-modality experts, each ``[n_modalities, B, latent_dim]``.
 
         The means are layer-normalised (zero mean and unit variance over their dimensions, no learned gain): the
         contrast's keys and the product of experts' inputs stay bounded whatever the losses push them to.
         """
-        means, stds = [], []
-        for key, encoder in self.codes.encoders.items():
-            mean, pre_std = self.experts[key](encoder(observations[key])).chunk(2, dim=1)
-            # Bounded codes: a LayerNorm without gain puts every mean on the sphere of radius sqrt(latent_dim).
-            means.append(F.layer_norm(mean, (self.latent_dim,)))
-            stds.append(_softplus_std(pre_std))
-        return th.stack(means), th.stack(stds)
+        raw_means, stds = self._raw_experts(observations)
+        # Bounded codes: a LayerNorm without gain puts every mean on the sphere of radius sqrt(latent_dim).
+        return F.layer_norm(raw_means, (self.latent_dim,)), stds
 
     @staticmethod
     def fuse(means: th.Tensor, stds: th.Tensor) -> th.Tensor:
@@ -250,9 +259,10 @@ class PoEExtractor(BaseFeaturesExtractor):
 
     def infer(self, observations: dict[str, th.Tensor]) -> JointState:
         """The experts and the posterior q(s | o) of a batch of observations, from one pass of the encoders."""
-        expert_means, expert_stds = self.expert_distributions(observations)
+        raw_means, expert_stds = self._raw_experts(observations)
+        expert_means = F.layer_norm(raw_means, (self.latent_dim,))
         mean, pre_std = self.posterior(self.fuse(expert_means, expert_stds)).chunk(2, dim=1)
-        return JointState(expert_means, expert_stds, mean, _softplus_std(pre_std))
+        return JointState(expert_means, expert_stds, mean, _softplus_std(pre_std), raw_means)
 
     @staticmethod
     def sample(mean: th.Tensor, std: th.Tensor) -> th.Tensor:
@@ -420,13 +430,15 @@ class MuMMISAC(ConcatSAC):
         kl = gaussian_kl(next_state.mean, next_state.std, prior_mean, prior_std).mean()
         loss = self.kl_coef * kl.clamp(min=self.free_nats)  # MuMMI's tf.maximum(mean KL, free_nats)
         queries = policy.contrastive_queries(encoder.sample(next_state.mean, next_state.std))
-        for key, means in zip(encoder.modality_keys, next_state.expert_means, strict=True):
+        for key, means, raw_means in zip(
+            encoder.modality_keys, next_state.expert_means, next_state.raw_expert_means, strict=True
+        ):
             scores = normalized_mse_scores(queries, means, self.contrastive_temperature)
             info_nce = losses.info_nce_from_scores(scores)
             loss = loss + self.contrastive_coef * self._modality_weight(key) * info_nce
             metrics[f"mummi_info_nce_{key}"] = info_nce.detach()
             metrics[f"mummi_info_nce_accuracy_{key}"] = losses.contrastive_accuracy(scores.detach())
-            metrics[f"mummi_key_norm_{key}"] = means.detach().norm(dim=1).mean()
+            metrics[f"mummi_key_norm_{key}"] = raw_means.detach().norm(dim=1).mean()  # before the layer norm
             metrics[f"mummi_key_cosine_{key}"] = _mean_pairwise_cosine(means.detach())
         metrics["mummi_query_norm"] = queries.detach().norm(dim=1).mean()
         metrics["mummi_kl"] = kl.detach()
