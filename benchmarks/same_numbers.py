@@ -129,18 +129,20 @@ def collect() -> dict[str, dict[str, th.Tensor]]:
 
 
 def compare(reference: dict[str, dict[str, th.Tensor]], current: dict[str, dict[str, th.Tensor]]) -> float:
-    """Print the largest absolute difference of each run; returns the largest of all (inf where names differ)."""
+    """Print the largest absolute difference of each run; returns the largest of all (inf where names are missing)."""
     worst = 0.0
     for run_name in sorted(reference.keys() | current.keys()):
         old, new = reference.get(run_name), current.get(run_name)
-        if old is None or new is None or old.keys() != new.keys():
-            missing = sorted(set(old or {}) ^ set(new or {}))
-            print(f"{run_name:28s} DIFFERENT NAMES: {missing[:6]}")
+        # New metrics (a new version logs more) are listed, not failed; anything the old run had must be there.
+        if old is None or new is None or not old.keys() <= new.keys():
+            missing = sorted(set(old or {}) - set(new or {}))
+            print(f"{run_name:28s} MISSING NAMES: {missing[:6]}")
             worst = float("inf")
             continue
         difference = max(float((old[k].double() - new[k].double()).abs().max()) if old[k].numel() else 0.0 for k in old)
         worst = max(worst, difference)
-        print(f"{run_name:28s} {len(old):4d} tensors  max |difference| {difference:.3g}")
+        added = sorted(k.removeprefix("metric/train/") for k in new.keys() - old.keys())
+        print(f"{run_name:28s} {len(old):4d} tensors  max |difference| {difference:.3g}" + (f"  (new: {added})" if added else ""))
     return worst
 
 

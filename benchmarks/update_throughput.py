@@ -15,6 +15,13 @@ path. It also reports the compile time (the first two gradient steps: both varia
     python benchmarks/update_throughput.py --steps 200 --device cuda
     python benchmarks/update_throughput.py --compile --device cpu --methods mib,mib_non_loss
     python benchmarks/update_throughput.py --actor-pass
+    python benchmarks/update_throughput.py --precision fp32 bf16            # every contender, eager
+    python benchmarks/update_throughput.py --precision fp32 bf16 --compile  # and each one compiled
+
+With ``--precision`` it measures each contender (``--methods``) in each precision (issue 16), eager and, with
+``--compile``, compiled too. The target on this CPU: MIB bf16 eager at least 3x MIB fp32 eager, and bf16 compiled
+faster than bf16 eager. It also times a bf16 GEMM (this CPU's matmul peak, as torch reaches it) and MIB's image
+encoder alone (forward and backward at the paper's batch), and reports the fraction of that peak the encoder reaches.
 
 With ``--actor-pass`` it measures the cost of SAC-AE's step order (issue 17): the actor judged on the encoder as the
 critic's step left it, one more forward pass without gradient every actor update, against the order before, where
@@ -80,6 +87,11 @@ def build(variant: str, env: gym.Env, batch_size: int, device: str):
     if variant == "d_sb3_mib_extractor":
         policy_kwargs = {"features_extractor_class": MIBExtractor, "net_arch": [1024, 1024]}
         return stable_baselines3.SAC("MultiInputPolicy", env, policy_kwargs=policy_kwargs, **common)
+    if variant.count("/") == 2:  # method/precision/mode
+        name, precision, mode = variant.split("/")
+        return make(
+            name, env, replay_buffer_class=DictReplayBuffer, compile=mode == "compiled", precision=precision, **common
+        )
     if variant.endswith(("/eager", "/compiled")):
         name, mode = variant.split("/")
         return make(name, env, replay_buffer_class=DictReplayBuffer, compile=mode == "compiled", **common)
@@ -128,6 +140,60 @@ def fill(model, env: PaperShapedEnv, n: int, rng: np.random.Generator) -> None:
         model.replay_buffer.add(obs, nxt, rng.uniform(-1, 1, (1, 6)).astype(np.float32), np.zeros(1), np.zeros(1), [{}])
 
 
+def gemm_peak(dtype: th.dtype, device: str, size: int = 2048, repeats: int = 10) -> float:
+    """FLOP/s of a square ``size`` GEMM in ``dtype``: the matmul peak as torch reaches it on this machine."""
+    a, b = (th.randn(size, size, device=device, dtype=dtype) for _ in range(2))
+    for _ in range(3):
+        a @ b
+    if device.startswith("cuda"):
+        th.cuda.synchronize()
+    start = time.perf_counter()
+    for _ in range(repeats):
+        a @ b
+    if device.startswith("cuda"):
+        th.cuda.synchronize()
+    return 2 * size**3 * repeats / (time.perf_counter() - start)
+
+
+def encoder_flops(encoder: th.nn.Module, image_shape: tuple[int, ...], batch_size: int) -> float:
+    """FLOPs of one forward and backward of an image encoder (convolutions and the head's Linear): the backward is
+    the gradient of the weights and of the inputs, but for the first layer's input, which needs none."""
+    total, shape = 0.0, image_shape
+    for index, layer in enumerate(module for module in encoder.modules() if isinstance(module, th.nn.Conv2d)):
+        height = (shape[1] - layer.kernel_size[0]) // layer.stride[0] + 1
+        width = (shape[2] - layer.kernel_size[1]) // layer.stride[1] + 1
+        forward = 2 * batch_size * layer.out_channels * height * width * layer.in_channels * layer.kernel_size[0] ** 2
+        total += forward * (2 if index == 0 else 3)
+        shape = (layer.out_channels, height, width)
+    linear = next(module for module in encoder.modules() if isinstance(module, th.nn.Linear))
+    return total + 3 * 2 * batch_size * linear.in_features * linear.out_features
+
+
+def time_encoder(precision: str, env: PaperShapedEnv, batch_size: int, device: str, repeats: int = 10) -> tuple[float, float]:
+    """Seconds per forward + backward of MIB's image encoder at ``batch_size`` in ``precision``, and its FLOPs."""
+    from sb3_mib.encoders import ConvEncoder
+    from sb3_mib.precision import autocast, compute_dtype
+
+    encoder = ConvEncoder(env.observation_space["image"]).to(device)
+    pixels = th.randint(0, 256, (batch_size, *env.observation_space["image"].shape), dtype=th.uint8, device=device)
+    images = pixels.contiguous(memory_format=th.channels_last).to(compute_dtype(precision)) / 255.0
+
+    def once() -> None:
+        with autocast(precision, device):
+            encoder(images).float().sum().backward()
+
+    for _ in range(3):
+        once()
+    if device.startswith("cuda"):
+        th.cuda.synchronize()
+    start = time.perf_counter()
+    for _ in range(repeats):
+        once()
+    if device.startswith("cuda"):
+        th.cuda.synchronize()
+    return (time.perf_counter() - start) / repeats, encoder_flops(encoder, env.observation_space["image"].shape, batch_size)
+
+
 def time_updates(model, steps: int, batch_size: int) -> float:
     """Gradient steps per second of one ``train(steps)`` call."""
     if model.device.type == "cuda":
@@ -172,7 +238,8 @@ def main() -> None:
     parser.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: torch's choice)")
     parser.add_argument("--compile", action="store_true", help="eager against compile=True, per contender")
     parser.add_argument("--actor-pass", action="store_true", help="SAC-AE's order against the previous one (issue 17)")
-    parser.add_argument("--methods", default=",".join(COMPILE_METHODS), help="contenders measured with --compile")
+    parser.add_argument("--methods", default=",".join(COMPILE_METHODS), help="contenders of --compile and --precision")
+    parser.add_argument("--precision", nargs="+", choices=["fp32", "bf16"], default=None, help="precisions to compare")
     parser.add_argument("--tf32", choices=["default", "on", "off"], default="default", help="TF32 matmuls and convs on CUDA")
     parser.add_argument("--output", type=Path, default=None, help="JSON results (default: benchmarks/results/...)")
     args = parser.parse_args()
@@ -183,7 +250,7 @@ def main() -> None:
     device = "cuda" if args.device == "auto" and th.cuda.is_available() else ("cpu" if args.device == "auto" else args.device)
     results_dir = Path(__file__).parent / "results"
     report = {
-        "benchmark": "update_throughput" + ("_compile" if args.compile else ""),
+        "benchmark": "update_throughput" + ("_precision" if args.precision else "") + ("_compile" if args.compile else ""),
         "device": th.cuda.get_device_name(0)
         if device.startswith("cuda")
         else f"cpu ({platform.processor() or platform.machine()}, {th.get_num_threads()} threads)",
@@ -194,7 +261,53 @@ def main() -> None:
         "torch": th.__version__,
         "stable_baselines3": stable_baselines3.__version__,
     }
-    if args.actor_pass:
+    if args.precision:
+        methods = [name for name in args.methods.split(",") if name]
+        modes = ("eager", "compiled") if args.compile else ("eager",)
+        variants = [f"{name}/{precision}/{mode}" for name in methods for precision in args.precision for mode in modes]
+        samples, results, warmup_seconds = measure(variants, args, device)
+        ratios: dict[str, float] = {}
+        targets: dict[str, bool] = {}
+        if {"fp32", "bf16"} <= set(args.precision):
+            for name in methods:
+                ratios[f"{name} bf16 / fp32 eager"] = results[f"{name}/bf16/eager"] / results[f"{name}/fp32/eager"]
+            if "mib" in methods:
+                ratio = ratios["mib bf16 / fp32 eager"]
+                targets["mib bf16 eager >= 3x mib fp32 eager"] = ratio >= 3.0
+                if args.compile:
+                    best = max(results["mib/bf16/compiled"], results["mib/bf16/eager"]) / results["mib/fp32/eager"]
+                    ratios["mib best bf16 / fp32 eager"] = best
+        if args.compile:
+            for name in methods:
+                for precision in args.precision:
+                    ratios[f"{name} {precision} compiled / eager"] = (
+                        results[f"{name}/{precision}/compiled"] / results[f"{name}/{precision}/eager"]
+                    )
+            if "mib" in methods and "bf16" in args.precision:
+                targets["mib bf16 compiled > bf16 eager"] = ratios["mib bf16 compiled / eager"] > 1.0
+        for name, value in ratios.items():
+            print(f"{name:36s} {value:.3f}x")
+        for name, met in targets.items():
+            print(f"target {name}: {'met' if met else 'MISSED'}")
+        peak = gemm_peak(th.bfloat16, device)
+        encoder = {}
+        for precision in args.precision:
+            seconds, flops = time_encoder(precision, PaperShapedEnv(), args.batch_size, device)
+            encoder[precision] = {"seconds_forward_backward": seconds, "flops": flops, "flop_per_s": flops / seconds,
+                                  "fraction_of_bf16_gemm_peak": flops / seconds / peak}  # fmt: skip
+            print(f"image encoder {precision}: {seconds * 1e3:.1f} ms forward+backward at batch {args.batch_size}, "
+                  f"{flops / seconds / 1e9:.0f} GFLOP/s = {flops / seconds / peak:.1%} of the bf16 GEMM peak "
+                  f"({peak / 1e9:.0f} GFLOP/s, 2048^3)")  # fmt: skip
+        compile_seconds = (
+            {name: warmup_seconds[f"{name}/bf16/compiled"] - warmup_seconds[f"{name}/bf16/eager"] for name in methods}
+            if args.compile and "bf16" in args.precision
+            else {}
+        )
+        report.update(samples=samples, steps_per_second=results, ratios=ratios, targets_met=targets,
+                      bf16_gemm_flop_per_s=peak, image_encoder=encoder, bf16_compile_seconds=compile_seconds)  # fmt: skip
+        suffix = "_compile" if args.compile else ""
+        output = args.output or results_dir / f"update_throughput_precision{suffix}_{device.split(':')[0]}.json"
+    elif args.actor_pass:
         variants = [f"{name}/{order}" for name in ACTOR_PASS_METHODS for order in ("sac_ae_order", "previous_order")]
         samples, results, _ = measure(variants, args, device)
         costs = {name: results[f"{name}/previous_order"] / results[f"{name}/sac_ae_order"] for name in ACTOR_PASS_METHODS}

@@ -27,6 +27,8 @@ from stable_baselines3.common.torch_layers import BaseFeaturesExtractor
 from torch import nn
 from torch.nn import functional as F
 
+from sb3_mib.precision import Float32LayerNorm
+
 
 def sac_ae_weight_init(module: nn.Module) -> None:
     """SAC-AE's initialisation: orthogonal linear layers, delta-orthogonal convolutions, zero biases."""
@@ -58,13 +60,15 @@ class ConvEncoder(nn.Module):
     def __init__(self, observation_space: spaces.Box, feature_dim: int = 50, num_layers: int = 4, num_filters: int = 32):
         super().__init__()
         n_channels = observation_space.shape[0]
-        layers: list[nn.Module] = [nn.Conv2d(n_channels, num_filters, 3, stride=2), nn.ReLU()]
+        # In-place ReLUs: a convolution's backward needs its input, not its output, so no activation is copied.
+        layers: list[nn.Module] = [nn.Conv2d(n_channels, num_filters, 3, stride=2), nn.ReLU(inplace=True)]
         for _ in range(num_layers - 1):
-            layers += [nn.Conv2d(num_filters, num_filters, 3, stride=1), nn.ReLU()]
-        self.convs = nn.Sequential(*layers, nn.Flatten())
+            layers += [nn.Conv2d(num_filters, num_filters, 3, stride=1), nn.ReLU(inplace=True)]
+        self.convs = nn.Sequential(*layers)
         with th.no_grad():
-            n_flatten = self.convs(th.zeros(1, *observation_space.shape)).shape[1]
-        self.head = nn.Sequential(nn.Linear(n_flatten, feature_dim), nn.LayerNorm(feature_dim), nn.Tanh())
+            self.maps_shape = tuple(self.convs(th.zeros(1, *observation_space.shape)).shape[1:])
+        n_flatten = int(np.prod(self.maps_shape))
+        self.head = nn.Sequential(nn.Linear(n_flatten, feature_dim), Float32LayerNorm(feature_dim), nn.Tanh())
         # Channels-last convolutions: measured 1.35x faster MIB updates on CPU (oneDNN), neutral elsewhere.
         self.convs.to(memory_format=th.channels_last)  # type: ignore[call-overload]
         # True in the actor's copy of SAC-AE's routing: the convs are the critic's, and no actor gradient reaches them.
@@ -75,9 +79,19 @@ class ConvEncoder(nn.Module):
         image = image.contiguous(memory_format=th.channels_last)
         if self.detach_convs:
             with th.no_grad():
-                features = self.convs(image)
-            return self.head(features)
-        return self.head(self.convs(image))
+                maps = self.convs(image)
+        else:
+            maps = self.convs(image)
+        return self.head[2](self.head[1](self._flat_linear(maps)))
+
+    def _flat_linear(self, maps: th.Tensor) -> th.Tensor:
+        """The head's Linear on the flattened feature maps, in their (channels-last) memory order: no copy."""
+        linear = self.head[0]
+        if maps.dtype == th.float32:
+            return linear(maps.flatten(1))
+        channels, height, width = self.maps_shape
+        weight = linear.weight.to(maps.dtype).view(-1, channels, height, width).permute(0, 2, 3, 1).reshape(linear.out_features, -1)
+        return F.linear(maps.permute(0, 2, 3, 1).reshape(maps.shape[0], -1), weight, linear.bias.to(maps.dtype))
 
 
 def tied_conv_copy(extractor: ExtractorT) -> ExtractorT:
@@ -227,5 +241,5 @@ class MIBExtractor(BaseFeaturesExtractor):
         The std is ``softplus(x - 5)``, the deep-VIB parametrisation (Alemi et al., 2017), so that z_t starts
         nearly deterministic and the InfoNCE term can learn before the KL term widens it.
         """
-        mean, pre_std = self.stochastic(joint).chunk(2, dim=1)
+        mean, pre_std = self.stochastic(joint).float().chunk(2, dim=1)  # fp32 under bf16: the KL and z read these
         return mean, F.softplus(pre_std - 5.0) + 1e-6

@@ -5,7 +5,8 @@
 
     h(z_t, a_t, z_{t+1}) = l_delta(m_eta(z_t, a_t))^T W l_delta^-(z_{t+1})                 (Eq. "score function")
 
-The negatives N of each transition are the other B - 1 next states of the minibatch.
+The negatives N of each transition are the other B - 1 next states of the minibatch. Each loss function computes in
+float32 whatever the caller's precision (:func:`sb3_mib.precision.float32`).
 """
 
 from __future__ import annotations
@@ -13,7 +14,10 @@ from __future__ import annotations
 import torch as th
 from torch.nn import functional as F
 
+from sb3_mib.precision import float32
 
+
+@float32
 def kl_to_standard_normal(mean: th.Tensor, std: th.Tensor) -> th.Tensor:
     """KL( N(mean, diag(std^2)) || N(0, I) ) per sample, summed over latent dimensions (Eq. "up bound").
 
@@ -26,6 +30,7 @@ def kl_to_standard_normal(mean: th.Tensor, std: th.Tensor) -> th.Tensor:
     return 0.5 * (std.pow(2) + mean.pow(2) - 1.0 - 2.0 * th.log(std)).sum(dim=-1)
 
 
+@float32
 def bilinear_scores(queries: th.Tensor, keys: th.Tensor, weight: th.Tensor) -> th.Tensor:
     """The score matrix ``h[b, l] = queries[b]^T W keys[l]`` (Eq. "score function"), as ``[B, B]`` logits.
 
@@ -36,6 +41,7 @@ def bilinear_scores(queries: th.Tensor, keys: th.Tensor, weight: th.Tensor) -> t
     return queries @ weight @ keys.T
 
 
+@float32
 def info_nce_from_scores(scores: th.Tensor) -> th.Tensor:
     """Mean cross-entropy of each row of ``scores`` against its diagonal entry: minus the InfoNCE bound (Eq. "lb").
 
@@ -44,6 +50,7 @@ def info_nce_from_scores(scores: th.Tensor) -> th.Tensor:
     return F.cross_entropy(scores, th.arange(scores.shape[0], device=scores.device))
 
 
+@float32
 def info_nce_bilinear(queries: th.Tensor, keys: th.Tensor, weight: th.Tensor) -> th.Tensor:
     """Minus the InfoNCE lower bound of I(z_t, a_t; z_{t+1}) with the bilinear score (Eqs. "lb", "score function").
 
@@ -60,6 +67,7 @@ def contrastive_accuracy(scores: th.Tensor) -> th.Tensor:
     return (scores.argmax(dim=1) == th.arange(scores.shape[0], device=scores.device)).float().mean()
 
 
+@float32
 def mib_objective(kl: th.Tensor, info_nce: th.Tensor, kl_coef: float) -> th.Tensor:
     """The MIB loss of Eq. "loss": ``alpha * mean_b KL_b + InfoNCE`` (the InfoNCE term already carries the minus sign).
 

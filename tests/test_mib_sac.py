@@ -285,7 +285,8 @@ def test_learn_reads_the_device_metrics_only_when_the_logger_is_used(monkeypatch
     assert not any(reads)  # no train() call read (and waited for) the metrics of the one before
     values = model.logger.name_to_value
     assert reads[-1] == {"critic_loss": 60, "kl": 60, "info_nce": 60, "mib_loss": 60, "info_nce_accuracy": 60,
-                         "actor_loss": 30, "ent_coef": 30, "ent_coef_loss": 30}  # fmt: skip
+                         "critic_grad_norm": 60, "representation_grad_norm": 60,
+                         "actor_loss": 30, "ent_coef": 30, "ent_coef_loss": 30, "actor_grad_norm": 30}  # fmt: skip
     assert np.isfinite(values["train/kl"]) and values["train/learning_rate"] == model.learning_rate
 
 

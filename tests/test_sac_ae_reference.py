@@ -66,7 +66,7 @@ class Reference:
             self.optimizers = [make(critic, lr=lr), make(actor, lr=lr), make([self.log_alpha], lr=lr, betas=(0.5, 0.999))]
 
     def encode(self, obs: th.Tensor, head: nn.Module, detach: bool = False, target: bool = False) -> th.Tensor:
-        h = (self.target_convs if target else self.convs)(obs / 255.0)
+        h = (self.target_convs if target else self.convs)(obs / 255.0).flatten(1)  # SAC-AE flattens C, H, W
         return (self.target_head if target else head)(h.detach() if detach else h)
 
     def act(self, features: th.Tensor) -> tuple[th.Tensor, th.Tensor]:

@@ -41,6 +41,7 @@ from torch.nn import functional as F
 from sb3_mib import losses
 from sb3_mib.baselines.common import ConcatPolicy, ConcatSAC
 from sb3_mib.encoders import sac_ae_weight_init
+from sb3_mib.precision import Float32LayerNorm
 
 
 def _mlp(input_dim: int, hidden_dim: int, output_dim: int) -> nn.Sequential:
@@ -80,10 +81,10 @@ class DBPolicy(ConcatPolicy):
         self.generative_std = nn.Parameter(th.ones(()))  # DB's GenerativeNetworkGaussianFix: one std for all dims
         self.projection_head = nn.Sequential(
             nn.Linear(code_dim, hidden),
-            nn.LayerNorm(hidden),
+            Float32LayerNorm(hidden),
             nn.ReLU(),
             nn.Linear(hidden, self.projection_dim),
-            nn.LayerNorm(self.projection_dim),
+            Float32LayerNorm(self.projection_dim),
         )
         for module in (self.transition, self.generative, self.projection_head):
             module.apply(sac_ae_weight_init)
@@ -165,10 +166,11 @@ class DBSAC(ConcatSAC):
         with th.no_grad():
             next_codes = next_target_features[:batch]  # the target encoder's s_{t+1}^- (first shifted copy)
             keys = policy.projection_head_target(next_codes)
-        mean, pre_std = policy.transition(th.cat([features, actions], dim=1)).chunk(2, dim=1)
+        # The distributions' parameters in fp32 (under bf16 too): the KL, the samples and the likelihood read them.
+        mean, pre_std = policy.transition(th.cat([features, actions], dim=1)).float().chunk(2, dim=1)
         std = F.softplus(pre_std).clamp(min=1e-3)
         latent = mean + std * th.randn_like(std)
-        predicted_mean = policy.generative(latent)
+        predicted_mean = policy.generative(latent).float()
         predicted_std = F.softplus(policy.generative_std).clamp(min=0.1).expand_as(predicted_mean)
         predicted = predicted_mean + predicted_std * th.randn_like(predicted_mean)
         scores = losses.bilinear_scores(policy.projection_head(predicted), keys, policy.score_weight)

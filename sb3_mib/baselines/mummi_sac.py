@@ -109,6 +109,7 @@ from torch.nn import functional as F
 from sb3_mib import losses
 from sb3_mib.baselines.common import ConcatExtractor, ConcatPolicy, ConcatSAC
 from sb3_mib.encoders import sac_ae_weight_init
+from sb3_mib.precision import float32
 
 # MuMMI's floor on every standard deviation (experts, posterior, prior): softplus(x) + 0.1.
 MIN_STD = 0.1
@@ -118,6 +119,7 @@ def _softplus_std(pre_std: th.Tensor) -> th.Tensor:
     return F.softplus(pre_std) + MIN_STD
 
 
+@float32
 def gaussian_kl(mean_q: th.Tensor, std_q: th.Tensor, mean_p: th.Tensor, std_p: th.Tensor) -> th.Tensor:
     """``KL( N(mean_q, std_q^2) || N(mean_p, std_p^2) )`` of diagonal Gaussians per sample, summed over dimensions.
 
@@ -134,6 +136,7 @@ def gaussian_kl(mean_q: th.Tensor, std_q: th.Tensor, mean_p: th.Tensor, std_p: t
     return 0.5 * (variance_ratio + squared_distance - 1.0 - th.log(variance_ratio)).sum(dim=-1)
 
 
+@float32
 def mse_scores(queries: th.Tensor, keys: th.Tensor) -> th.Tensor:
     """MuMMI's "mse" kernel on raw codes, ``h[b, l] = -|| queries[b] - keys[l] ||^2``, as ``[B, B]`` logits.
 
@@ -143,6 +146,7 @@ def mse_scores(queries: th.Tensor, keys: th.Tensor) -> th.Tensor:
     return 2.0 * queries @ keys.T - queries.pow(2).sum(dim=1, keepdim=True) - keys.pow(2).sum(dim=1).unsqueeze(0)
 
 
+@float32
 def normalized_mse_scores(queries: th.Tensor, keys: th.Tensor, temperature: float) -> th.Tensor:
     """MuMMI's kernel on codes divided by their norms: ``-|| q/|q| - k/|k| ||^2 / temperature``, in ``[-4/T, 0]``.
 
@@ -155,6 +159,7 @@ def normalized_mse_scores(queries: th.Tensor, keys: th.Tensor, temperature: floa
     return mse_scores(F.normalize(queries, dim=1), F.normalize(keys, dim=1)) / temperature
 
 
+@float32
 def _mean_pairwise_cosine(codes: th.Tensor) -> th.Tensor:
     """The mean cosine between the codes of two different samples: 1 when they have collapsed onto one direction."""
     unit = F.normalize(codes, dim=1)
@@ -236,7 +241,8 @@ class PoEExtractor(BaseFeaturesExtractor):
         """The experts' means before their layer norm and their standard deviations, ``[n_modalities, B, latent_dim]``."""
         means, stds = [], []
         for key, encoder in self.codes.encoders.items():
-            mean, pre_std = self.experts[key](encoder(observations[key])).chunk(2, dim=1)
+            # fp32 under bf16 too: the layer norm, the product of experts and the losses read these.
+            mean, pre_std = self.experts[key](encoder(observations[key])).float().chunk(2, dim=1)
             means.append(mean)
             stds.append(_softplus_std(pre_std))
         return th.stack(means), th.stack(stds)
@@ -261,7 +267,7 @@ class PoEExtractor(BaseFeaturesExtractor):
         """The experts and the posterior q(s | o) of a batch of observations, from one pass of the encoders."""
         raw_means, expert_stds = self._raw_experts(observations)
         expert_means = F.layer_norm(raw_means, (self.latent_dim,))
-        mean, pre_std = self.posterior(self.fuse(expert_means, expert_stds)).chunk(2, dim=1)
+        mean, pre_std = self.posterior(self.fuse(expert_means, expert_stds)).float().chunk(2, dim=1)
         return JointState(expert_means, expert_stds, mean, _softplus_std(pre_std), raw_means)
 
     @staticmethod
@@ -329,7 +335,7 @@ class MuMMIPolicy(ConcatPolicy):
         :param states: ``[B, state_dim]`` the joint states s_t (samples, as MuMMI's prior reads its previous sample)
         :param actions: ``[B, action_dim]`` the actions taken (scaled to [-1, 1], as the replay buffer holds them)
         """
-        mean, pre_std = self.prior(th.cat([states, actions], dim=1)).chunk(2, dim=1)
+        mean, pre_std = self.prior(th.cat([states, actions], dim=1)).float().chunk(2, dim=1)
         return mean, _softplus_std(pre_std)
 
     def contrastive_queries(self, states: th.Tensor) -> th.Tensor:
@@ -337,7 +343,7 @@ class MuMMIPolicy(ConcatPolicy):
 
         :param states: ``[B, state_dim]`` joint states
         """
-        return self.joint_transform(states)
+        return self.joint_transform(states).float()
 
     def representation_parameters(self) -> Iterator[nn.Parameter]:
         """What MuMMI's loss trains: the encoders, the experts, the posterior, the prior and the transform g."""

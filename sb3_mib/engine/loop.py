@@ -5,7 +5,10 @@ returning its metrics as 0-d tensors) ``gradient_steps`` times, with the actor a
 counted across calls. It holds what is the same for every method: the optimizer steps by role (``optimizer.step()``,
 or torch's functional Adam inside a compiled graph), the compiled step (:mod:`sb3_mib.compiling`), the minibatch drawn
 on the host or inside the graph (a buffer on the device), and the metrics summed on the device and recorded in SB3's
-logger only when it is read, so that no gradient step waits for the device.
+logger only when it is read, so that no gradient step waits for the device. When they are read, a NaN or an infinity
+among them raises :class:`NonFiniteMetricError`, before anything is saved: a diverged run stops at its last good
+checkpoint instead of training on. Under ``precision="bf16"`` the steps and ``predict`` run under bf16 autocast
+(:mod:`sb3_mib.precision`).
 """
 
 from __future__ import annotations
@@ -14,6 +17,7 @@ from collections import defaultdict
 from collections.abc import Callable, Sequence
 from typing import Any, TypeVar
 
+import numpy as np
 import torch as th
 from stable_baselines3 import SAC as SB3SAC
 from stable_baselines3.common.logger import Logger
@@ -21,8 +25,13 @@ from stable_baselines3.common.type_aliases import DictReplayBufferSamples, Maybe
 
 from sb3_mib import compiling
 from sb3_mib.buffers import FrameStackReplayBuffer
+from sb3_mib.precision import autocast, check_precision
 
-__all__ = ["StepLoopSAC"]
+__all__ = ["NonFiniteMetricError", "StepLoopSAC"]
+
+
+class NonFiniteMetricError(FloatingPointError):
+    """A training metric (a loss, a gradient norm) was NaN or infinite: the run diverged."""
 
 SelfStepLoopSAC = TypeVar("SelfStepLoopSAC", bound="StepLoopSAC")
 
@@ -35,6 +44,8 @@ class StepLoopSAC(SB3SAC):
         each updating the actor and the targets (see :class:`~sb3_mib.engine.sac.SharedEncoderSAC`)
     :param compile: run each gradient step as one ``torch.compile`` graph (see
         :class:`~sb3_mib.engine.sac.SharedEncoderSAC`); a dict passes ``torch.compile``'s options
+    :param precision: ``"fp32"`` or ``"bf16"``: the gradient steps, ``predict`` and so collection and evaluation run
+        under bf16 autocast (see :mod:`sb3_mib.precision`)
     :param args: :class:`stable_baselines3.SAC`'s arguments
     :param kwargs: :class:`stable_baselines3.SAC`'s arguments
     """
@@ -45,8 +56,10 @@ class StepLoopSAC(SB3SAC):
         actor_update_interval: int = 2,
         initial_burst: bool = True,
         compile: bool | dict[str, Any] = False,
+        precision: str = "fp32",
         **kwargs: Any,
     ):
+        self.precision = check_precision(precision)
         self.actor_update_interval = actor_update_interval
         self.initial_burst = initial_burst
         self.compile = compile
@@ -56,6 +69,7 @@ class StepLoopSAC(SB3SAC):
         # Training metrics summed on the device between two log dumps (see _end_train).
         self._metric_sums: dict[str, th.Tensor] = {}
         self._metric_counts: dict[str, int] = {}
+        self._metrics_since = 0  # the first gradient step the pending sums hold
         self._in_train = False
         super().__init__(*args, **kwargs)
 
@@ -110,6 +124,8 @@ class StepLoopSAC(SB3SAC):
     def _begin_train(self) -> dict[str, list[th.Tensor]]:
         """Training mode and SB3's learning-rate schedule (actor, critic, temperature); returns the metric store."""
         self._in_train = True  # SB3's code below reads the logger: that must not read the pending metrics
+        if not self._metric_sums:
+            self._metrics_since = self._n_updates
         self.policy.set_training_mode(True)
         optimizers: list[th.optim.Optimizer] = [self.policy.actor.optimizer, self.policy.critic.optimizer]
         if self.ent_coef_optimizer is not None:
@@ -148,7 +164,8 @@ class StepLoopSAC(SB3SAC):
         if data is None:
             assert isinstance(self.replay_buffer, FrameStackReplayBuffer)
             data = self.replay_buffer.draw(batch_size)
-        return self._update(data, update_actor, update_targets)
+        with autocast(self.precision, self.device):
+            return self._update(data, update_actor, update_targets)
 
     def _stacked_update(
         self, data: DictReplayBufferSamples | None, batch_size: int, update_actor: bool, update_targets: bool
@@ -183,14 +200,32 @@ class StepLoopSAC(SB3SAC):
         self._in_train = False
 
     def _record_metrics(self) -> None:
-        """Record the means of the pending metric sums in SB3's logger (one transfer) and start new sums."""
+        """Record the means of the pending metric sums in SB3's logger (one transfer) and start new sums.
+
+        :raises NonFiniteMetricError: a metric is NaN or infinite over the gradient steps since the last read; it
+            names the metrics and the steps (a sum is finite only if every step's value was)
+        """
         if not self._metric_sums:
             return
-        names = list(self._metric_sums)
-        means = th.stack([self._metric_sums[name] / self._metric_counts[name] for name in names]).cpu().numpy()
+        names, means = self._pending_means()
         self._metric_sums, self._metric_counts = {}, {}
+        self._raise_if_not_finite(names, means)
         for name, value in zip(names, means, strict=True):
             self._logger.record(f"train/{name}", float(value))
+
+    def _pending_means(self) -> tuple[list[str], np.ndarray]:
+        names = list(self._metric_sums)
+        return names, th.stack([self._metric_sums[name] / self._metric_counts[name] for name in names]).cpu().numpy()
+
+    def _raise_if_not_finite(self, names: list[str], means: np.ndarray) -> None:
+        bad = [f"train/{name} = {value}" for name, value in zip(names, means, strict=True) if not np.isfinite(value)]
+        if bad:
+            raise NonFiniteMetricError(
+                f"{', '.join(bad)}: not finite over gradient steps {self._metrics_since}-{self._n_updates - 1} "
+                f"(environment steps up to {self.num_timesteps}, precision={self.precision!r}). The run diverged and "
+                "stops here, before anything is saved: its last checkpoint is the last good state. Resume from it with "
+                "a lower learning rate, or with precision='fp32' if this happened under bf16."
+            )
 
     @property
     def logger(self) -> Logger:
@@ -218,8 +253,37 @@ class StepLoopSAC(SB3SAC):
             progress_bar=progress_bar,
         )
 
+    def predict(
+        self,
+        observation: np.ndarray | dict[str, np.ndarray],
+        state: tuple[np.ndarray, ...] | None = None,
+        episode_start: np.ndarray | None = None,
+        deterministic: bool = False,
+    ) -> tuple[np.ndarray, tuple[np.ndarray, ...] | None]:
+        """SB3's ``predict``, in the model's precision (collection and evaluation call it too).
+
+        :raises NonFiniteMetricError: the policy's outputs are not finite (SB3's distribution refuses them) because
+            training diverged: the error names the training metrics that went non-finite, and their steps
+        """
+        with autocast(self.precision, self.device):
+            try:
+                return super().predict(observation, state, episode_start, deterministic)
+            except ValueError:
+                if self._metric_sums:  # a NaN policy after a diverged update: say which loss, not which distribution
+                    names, means = self._pending_means()
+                    if not np.isfinite(means).all():
+                        self._metric_sums, self._metric_counts = {}, {}
+                        self._raise_if_not_finite(names, means)
+                raise
+
+    def save(self, path: Any, exclude: Any = None, include: Any = None) -> None:
+        """SB3's ``save``, after reading the pending training metrics: a diverged model raises
+        :class:`NonFiniteMetricError` instead of being saved (over a checkpoint, say)."""
+        self._record_metrics()
+        super().save(path, exclude=exclude, include=include)
+
     def _excluded_save_params(self) -> list[str]:
-        metrics = ["_metric_sums", "_metric_counts", "_in_train"]
+        metrics = ["_metric_sums", "_metric_counts", "_metrics_since", "_in_train"]
         # compile is a choice of this process (SAC.load(path, compile=True)), not a property of the weights.
         compiled = ["compile", "_compiled_update", "_compiled_adams", "_learning_rate"]
         return [*super()._excluded_save_params(), *metrics, *compiled]

@@ -58,9 +58,10 @@ class SACAEActor(Actor):
     def dist_params_from_features(self, features: th.Tensor) -> tuple[th.Tensor, th.Tensor, dict[str, th.Tensor]]:
         """Mean and log-std of the action distribution given j_t."""
         latent_pi = self.latent_pi(features)
-        mean_actions = self.mu(latent_pi)
+        # fp32 from here under bf16 too: the log-probabilities, the tanh correction and the actions read these.
+        mean_actions = self.mu(latent_pi).float()
         log_std_min, log_std_max = self.log_std_bounds
-        log_std = log_std_min + 0.5 * (log_std_max - log_std_min) * (th.tanh(self.log_std(latent_pi)) + 1.0)  # type: ignore[operator]
+        log_std = log_std_min + 0.5 * (log_std_max - log_std_min) * (th.tanh(self.log_std(latent_pi).float()) + 1.0)  # type: ignore[operator]
         return mean_actions, log_std, {}
 
     def get_action_dist_params(self, obs: PyTorchObs) -> tuple[th.Tensor, th.Tensor, dict[str, th.Tensor]]:
@@ -231,7 +232,7 @@ class SharedEncoderPolicy(SACPolicy):
         """``[B, n_critics]`` Q-values of given features (online or target Q networks)."""
         critic = self.critic_target if target else self.critic
         q_input = th.cat([features, actions], dim=1)
-        return th.cat([q_net(q_input) for q_net in critic.q_networks], dim=1)
+        return th.cat([q_net(q_input).float() for q_net in critic.q_networks], dim=1)  # fp32: the TD target and losses
 
     def representation_parameters(self) -> Iterator[nn.Parameter]:
         """What the method's representation loss trains (its own optimizer); none here: the critic alone trains the

@@ -46,6 +46,7 @@ from sb3_mib.augment import random_shift
 from sb3_mib.buffers import FrameStackReplayBuffer
 from sb3_mib.engine.loop import StepLoopSAC
 from sb3_mib.engine.policies import SharedEncoderPolicy
+from sb3_mib.precision import check_precision, compute_dtype
 
 __all__ = ["SharedEncoderSAC"]
 
@@ -56,6 +57,11 @@ _OLD_OPTIMIZER_NAMES = ("mib_optimizer", "auxiliary_optimizer")
 
 def _repeat(tensor: th.Tensor, copies: int) -> th.Tensor:
     return tensor if copies == 1 else tensor.repeat(copies, *([1] * (tensor.dim() - 1)))
+
+
+def _global_norm(grads: tuple[th.Tensor, ...]) -> th.Tensor:
+    """The L2 norm of all the gradients together (one fused kernel for the per-tensor norms)."""
+    return th.linalg.vector_norm(th.stack(th._foreach_norm(grads)))
 
 
 class SharedEncoderSAC(StepLoopSAC):
@@ -76,6 +82,10 @@ class SharedEncoderSAC(StepLoopSAC):
         numbers with ``torch._inductor.config.fallback_random``, which makes compiled code draw eager's random
         numbers); the first ``train()`` pays the compilation (two graphs: the steps with and without the actor's
         update). It is not saved with the model: pass ``compile=True`` to ``load`` to compile a loaded model.
+    :param precision: ``"fp32"`` (default) or ``"bf16"``: convolutions and matmuls of the gradient steps, of
+        ``predict`` and so of collection and evaluation run in bfloat16 under ``torch.autocast`` (on CPU and CUDA);
+        parameters, gradients, optimizer states, LayerNorm statistics, the TD target and every loss stay float32 (see
+        :mod:`sb3_mib.precision`). Saved with the model; ``load(path, precision="fp32")`` overrides it.
     :param target_update_interval: update the target networks every this many gradient steps. Default: 2 (the
         paper's) with the engine's policies, whose ``train()`` counts gradient steps across calls; 1 (SB3's) with
         other policies, since SB3's ``train()`` counts within each call, where any interval acts as 1 at
@@ -140,6 +150,7 @@ class SharedEncoderSAC(StepLoopSAC):
         initial_burst: bool = True,
         image_pad: int = 4,
         compile: bool | dict[str, Any] = False,
+        precision: str = "fp32",
         _init_setup_model: bool = True,
     ):
         if not 0.0 < encoder_tau <= 1.0:
@@ -183,6 +194,7 @@ class SharedEncoderSAC(StepLoopSAC):
             actor_update_interval=actor_update_interval,
             initial_burst=initial_burst,
             compile=compile,
+            precision=precision,
             _init_setup_model=False,
         )
         if target_update_interval is None:
@@ -216,6 +228,12 @@ class SharedEncoderSAC(StepLoopSAC):
         self.replay_buffer_kwargs = {"frame_stack": int(frame_stacks[0]), **self.replay_buffer_kwargs}
 
     def _setup_model(self) -> None:
+        check_precision(self.precision)  # again: load(path, precision=...) sets it without __init__
+        if self.precision != "fp32" and not self._engine_trains:
+            raise ValueError(
+                f"precision={self.precision!r} runs {type(self).__name__}'s own gradient step in bf16, which trains "
+                f"{self.engine_policy.__name__}; with {self.policy_class.__name__} SB3's train() runs: pass precision='fp32'."
+            )
         if self.compile and not self._engine_trains:
             raise ValueError(
                 f"compile=True compiles {type(self).__name__}'s own gradient step, which trains "
@@ -282,15 +300,25 @@ class SharedEncoderSAC(StepLoopSAC):
 
     def _preprocess(self, observations: dict[str, th.Tensor]) -> dict[str, th.Tensor]:
         """SB3's ``preprocess_obs`` (float, images scaled to [0, 1]), with the keys to scale chosen once: its checks of
-        the spaces' bounds would otherwise run (and, compiled, break the graph) at every step."""
+        the spaces' bounds would otherwise run (and, compiled, break the graph) at every step.
+
+        Images come out channels-last (the convolutions' layout) and, under bf16, already in bf16: the uint8 pixels
+        are converted once, in place, instead of being copied to fp32, then to channels-last, then to bf16 by autocast
+        at every encoder pass (the fp32 values are the same as SB3's).
+        """
         assert self._scaled_keys is not None
         spaces_ = self.observation_space.spaces  # type: ignore[attr-defined]
+        image_dtype = compute_dtype(self.precision)
         inputs = {}
         for key, value in observations.items():
             if not isinstance(spaces_[key], spaces.Box):  # one-hot encodings: SB3's own
                 inputs[key] = preprocess_obs(value, spaces_[key], self.policy.normalize_images)
+            elif key in self._scaled_keys:
+                image = value.contiguous(memory_format=th.channels_last).to(image_dtype, copy=True)
+                # fp32: SB3's x / 255 to the bit; bf16: a multiply, as exact once rounded to bf16 and twice as fast
+                inputs[key] = image.div_(255.0) if image_dtype == th.float32 else image.mul_(1.0 / 255.0)
             else:
-                inputs[key] = value.float() / 255.0 if key in self._scaled_keys else value.float()
+                inputs[key] = value.float()
         return inputs  # type: ignore[return-value]
 
     def _td_target(
@@ -344,9 +372,11 @@ class SharedEncoderSAC(StepLoopSAC):
         # Both gradients before either step, so that each Adam gets its own loss's gradient (SAC-AE's separate
         # encoder updates); the critic's steps now, the representation's after the actor's.
         critic_grads = th.autograd.grad(critic_loss, self._critic_params, retain_graph=representation_loss is not None)
+        metrics["critic_grad_norm"] = _global_norm(critic_grads)
         representation_grads = None
         if representation_loss is not None:
             representation_grads = th.autograd.grad(representation_loss, self._representation_params)
+            metrics["representation_grad_norm"] = _global_norm(representation_grads)
         self._step("critic", critic_grads)
 
         if update_actor:
@@ -377,8 +407,10 @@ class SharedEncoderSAC(StepLoopSAC):
         log_prob = log_prob.reshape(-1, 1)
         min_q_pi = policy.q_values(q_features, actions_pi).min(dim=1, keepdim=True).values
         actor_loss = (ent_coef * log_prob - min_q_pi).mean()
-        self._step("actor", th.autograd.grad(actor_loss, self._actor_params))
+        actor_grads = th.autograd.grad(actor_loss, self._actor_params)
+        self._step("actor", actor_grads)
         metrics["actor_loss"] = actor_loss.detach()
+        metrics["actor_grad_norm"] = _global_norm(actor_grads)
         metrics["ent_coef"] = ent_coef.reshape(())
         if self.ent_coef_optimizer is not None and self.log_ent_coef is not None:
             assert isinstance(self.target_entropy, float)

@@ -1,0 +1,85 @@
+"""Mixed precision: what runs in bf16 under ``precision="bf16"``, and what stays float32.
+
+Under ``"bf16"`` every gradient step, ``predict`` and evaluation run inside ``torch.autocast`` with bfloat16, on the
+CPU (oneDNN's AMX and AVX-512 bf16 kernels) and on CUDA alike: convolutions and matmuls take bf16 inputs, accumulate
+in fp32 and return bf16. What the well-known mixed-precision RL code (DreamerV3, FastTD3) keeps in float32 stays
+float32 here:
+
+- parameters, gradients and optimizer states: autocast casts the fp32 parameters on the way in, and the casts'
+  backward returns fp32 gradients, so every Adam and every EMA runs in fp32 as before;
+- the statistics of every LayerNorm (:class:`Float32LayerNorm`);
+- the outputs of the heads that parametrise a distribution or a value (Q values, the actor's mean and log-std, the
+  bottlenecks' means and stds), cast to fp32 where they leave their last layer, so that the TD target, the critic
+  loss, log-probabilities, the tanh correction and the temperature loss are computed in fp32;
+- the loss functions themselves (KL terms, InfoNCE scores and their log-softmax, DB's and MuMMI's terms), decorated
+  with :func:`float32`: autocast off, tensor arguments in fp32.
+
+``"fp32"`` is the default and computes what the project computed before precision existed, bit for bit.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import functools
+from collections.abc import Callable
+from typing import Any, TypeVar
+
+import torch as th
+from torch import nn
+from torch.nn import functional as F
+
+__all__ = ["PRECISIONS", "Float32LayerNorm", "autocast", "check_precision", "compute_dtype", "float32"]
+
+PRECISIONS = ("fp32", "bf16")
+
+FunctionT = TypeVar("FunctionT", bound=Callable[..., Any])
+
+
+def check_precision(precision: str) -> str:
+    """Return ``precision`` if it is one of :data:`PRECISIONS`; otherwise raise a ``ValueError`` that says the choices."""
+    if precision not in PRECISIONS:
+        raise ValueError(
+            f"precision must be one of {PRECISIONS}, got {precision!r}: 'fp32' (the default) or 'bf16' (convolutions "
+            "and matmuls in bfloat16 under torch.autocast; losses, parameters and optimizer states stay float32)."
+        )
+    return precision
+
+
+def compute_dtype(precision: str) -> th.dtype:
+    """The dtype convolutions and matmuls run in: ``torch.bfloat16`` for ``"bf16"``, else ``torch.float32``."""
+    return th.bfloat16 if check_precision(precision) == "bf16" else th.float32
+
+
+def autocast(precision: str, device: th.device | str) -> contextlib.AbstractContextManager[Any]:
+    """The context a computation runs in under ``precision`` on ``device``: bf16 autocast, or nothing for fp32."""
+    if check_precision(precision) == "fp32":
+        return contextlib.nullcontext()
+    return th.autocast(device_type=th.device(device).type, dtype=th.bfloat16)
+
+
+def _to_float32(value: Any) -> Any:
+    return value.float() if isinstance(value, th.Tensor) and value.is_floating_point() else value
+
+
+def float32(function: FunctionT) -> FunctionT:
+    """Decorate a loss function so that it computes in float32 whatever the caller's precision: autocast off, its
+    floating-point tensor arguments cast to fp32 (a no-op for fp32 tensors, so fp32 callers get the same numbers)."""
+
+    @functools.wraps(function)
+    def in_float32(*args: Any, **kwargs: Any) -> Any:
+        tensor = next((value for value in (*args, *kwargs.values()) if isinstance(value, th.Tensor)), None)
+        device_type = tensor.device.type if tensor is not None else "cpu"
+        with th.autocast(device_type=device_type, enabled=False):
+            return function(*map(_to_float32, args), **{key: _to_float32(value) for key, value in kwargs.items()})
+
+    return in_float32  # type: ignore[return-value]
+
+
+class Float32LayerNorm(nn.LayerNorm):
+    """``nn.LayerNorm`` whose statistics and output are float32 under autocast too (its input is cast up first).
+
+    Under fp32 it is ``nn.LayerNorm`` exactly; its parameters and state-dict keys are the same.
+    """
+
+    def forward(self, input: th.Tensor) -> th.Tensor:
+        return F.layer_norm(input.float(), self.normalized_shape, self.weight, self.bias, self.eps)
