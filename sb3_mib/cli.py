@@ -8,7 +8,8 @@ from typing import Any
 
 
 def parse_key_values(values: Sequence[str], option: str = "--env-kwargs") -> dict[str, Any]:
-    """Parse ``key:value`` pairs the way rl-zoo3's ``StoreDict`` does (the value is a Python expression).
+    """Parse ``key:value`` pairs the way rl-zoo3's ``StoreDict`` does (the value is a Python expression), except that
+    a bare word is taken as a string: ``precision:bf16`` as ``precision:"'bf16'"``.
 
     :param values: the pairs
     :param option: the command-line option they came from (for the error)
@@ -19,7 +20,7 @@ def parse_key_values(values: Sequence[str], option: str = "--env-kwargs") -> dic
         key, sep, value = item.partition(":")
         if not sep:
             raise ValueError(f"{option} expects key:value, got {item!r}")
-        result[key] = eval(value)
+        result[key] = value if value.isidentifier() and value not in {"True", "False", "None"} else eval(value)
     return result
 
 

@@ -17,7 +17,7 @@ from __future__ import annotations
 
 import copy
 from collections.abc import Sequence
-from typing import TypeVar
+from typing import Any, TypeVar
 
 import numpy as np
 import torch as th
@@ -46,6 +46,37 @@ def sac_ae_weight_init(module: nn.Module) -> None:
 
 
 ExtractorT = TypeVar("ExtractorT", bound=nn.Module)
+
+
+class _FusedConvReLU(th.autograd.Function):
+    """``relu(conv2d(x))`` as one oneDNN kernel (ReLU as a post-op) on CPU bf16, with aten's backward.
+
+    Eager bf16 on CPU spends a fifth of the encoder's time in separate ReLU passes over the feature maps; fused, each
+    map is written once. Only where it applies (CPU, bf16, eager): compiled code fuses on its own, and fp32 keeps
+    aten's kernels, so that its numbers stay the same to the bit.
+    """
+
+    @staticmethod
+    def forward(ctx: Any, images: th.Tensor, weight: th.Tensor, bias: th.Tensor, stride: int) -> th.Tensor:
+        maps = th.ops.mkldnn._convolution_pointwise(images, weight, bias, [0, 0], [stride, stride], [1, 1], 1, "relu", [None], "")
+        ctx.save_for_backward(images, weight, maps)
+        ctx.stride = stride
+        return maps
+
+    @staticmethod
+    def backward(ctx: Any, grad: th.Tensor) -> tuple[th.Tensor | None, ...]:
+        images, weight, maps = ctx.saved_tensors
+        grad = th.ops.aten.threshold_backward(grad.contiguous(memory_format=th.channels_last), maps, 0)
+        needs = [bool(flag) for flag in ctx.needs_input_grad[:3]]
+        strides = [ctx.stride, ctx.stride]
+        grads = th.ops.aten.convolution_backward(
+            grad, images, weight, [weight.shape[0]], strides, [0, 0], [1, 1], False, [0, 0], 1, needs
+        )
+        return (*grads, None)
+
+
+def _fusable(images: th.Tensor) -> bool:
+    return images.dtype == th.bfloat16 and images.device.type == "cpu" and not th.compiler.is_compiling()
 
 
 class ConvEncoder(nn.Module):
@@ -79,10 +110,18 @@ class ConvEncoder(nn.Module):
         image = image.contiguous(memory_format=th.channels_last)
         if self.detach_convs:
             with th.no_grad():
-                maps = self.convs(image)
+                maps = self._trunk(image)
         else:
-            maps = self.convs(image)
+            maps = self._trunk(image)
         return self.head[2](self.head[1](self._flat_linear(maps)))
+
+    def _trunk(self, image: th.Tensor) -> th.Tensor:
+        if not _fusable(image):
+            return self.convs(image)
+        for conv in self.convs[::2]:
+            assert isinstance(conv, nn.Conv2d)
+            image = _FusedConvReLU.apply(image, conv.weight.to(image.dtype), conv.bias.to(image.dtype), conv.stride[0])
+        return image
 
     def _flat_linear(self, maps: th.Tensor) -> th.Tensor:
         """The head's Linear on the flattened feature maps, in their (channels-last) memory order: no copy."""
