@@ -1,9 +1,11 @@
-"""One command for the first GPU at hand: the CUDA tests, both throughput benchmarks at paper settings, TF32 on
-against off, and a 20K-agent-step MIB training on Hurdle Walker Walk on the fast path, in at most ``--minutes`` (8).
+"""One command for the first GPU at hand: the CUDA tests, both throughput benchmarks at paper settings, the MIB update in
+fp32, TF32 and bf16, and a 20K-agent-step MIB training on Hurdle Walker Walk on the fast path, in the fastest of the
+three precisions whose equivalence tests pass on this GPU, in at most ``--minutes`` (8).
 
 Everything lands in one folder (at most 8 files, so that a device call brings all of them back):
 
-    summary.json              what ran, for how long, its exit status, the headline figures, the GL renderer, TF32
+    summary.json              what ran, for how long, its exit status, the headline figures, the GL renderer, the
+                              eager MIB update in fp32 / TF32 / bf16 and the precision the training ran in
     log.txt                   every step's output
     update_throughput.json    eager against compiled gradient steps/s (MIB, Non-Loss)
     training_throughput.json  agent steps/s, {eager, compiled} x {n_envs 1, 8}, and the projected minutes per run
@@ -42,6 +44,7 @@ sys.path.insert(0, str(ROOT))  # run from a checkout without installing it (PYTH
 import sb3_mib  # noqa: E402  (registers the env ids, also in SubprocVecEnv's workers, which import this module)
 
 BENCHMARKS = ROOT / "benchmarks"
+JUNIT = Path("/tmp/gpu_check_precision_tests.xml")  # outside --out: the folder keeps to 8 files
 
 
 def run_step(name: str, command: list[str], budget: float, deadline: float, log: Path, summary: dict) -> bool:
@@ -89,10 +92,10 @@ class StopAfter(BaseCallback):
         return time.monotonic() < self.deadline
 
 
-def train(out: Path, agent_steps: int, n_envs: int, seconds: float, smoke: bool = False) -> None:
+def train(out: Path, agent_steps: int, n_envs: int, seconds: float, smoke: bool = False, precision: str = "fp32") -> None:
     """The fast-path MIB run: compiled, n_envs envs in subprocesses, one gradient step per transition, for
     ``agent_steps`` or ``seconds``, whichever ends first (``smoke``: eager, 100 random steps, small images, so that
-    a CPU gets through it)."""
+    a CPU gets through it), in ``precision``: ``fp32``, ``tf32`` (fp32 with TF32 matmuls and convolutions) or ``bf16``."""
     import numpy as np
     from stable_baselines3.common.callbacks import CallbackList, EvalCallback
     from stable_baselines3.common.env_util import make_vec_env
@@ -103,6 +106,8 @@ def train(out: Path, agent_steps: int, n_envs: int, seconds: float, smoke: bool 
     env = make_vec_env("sb3_mib/HurdleWalkerWalk-v0", n_envs=n_envs, seed=0, vec_env_cls=SubprocVecEnv, env_kwargs=env_kwargs)
     eval_env = make_vec_env("sb3_mib/HurdleWalkerWalk-v0", n_envs=1, seed=1000, env_kwargs=env_kwargs)
     settings = {"compile": False, "learning_starts": 100, "batch_size": 32} if smoke else {"compile": True}
+    th.backends.cuda.matmul.allow_tf32 = th.backends.cudnn.allow_tf32 = precision == "tf32"
+    settings["precision"] = "bf16" if precision == "bf16" else "fp32"
     model = sb3_mib.SAC("MIBPolicy", env, gradient_steps=-1, seed=0, **settings)
     model.set_logger(configure(str(out / "train_log"), ["csv"]))
     evaluate = EvalCallback(
@@ -136,7 +141,7 @@ def train(out: Path, agent_steps: int, n_envs: int, seconds: float, smoke: bool 
             axis.plot(progress["time/total_timesteps"] * 2, progress[name])
         axis.set(title=name, xlabel="environment steps")
     where = th.cuda.get_device_name(0) if th.cuda.is_available() else "cpu (smoke test)"
-    figure.suptitle(f"MIB, Hurdle Walker Walk, fast path on {where}")
+    figure.suptitle(f"MIB, Hurdle Walker Walk, fast path on {where}, {precision}")
     figure.tight_layout()
     figure.savefig(out / "training_curves.png", dpi=110)
 
@@ -148,7 +153,11 @@ def plan(args: argparse.Namespace, python: str, device: str) -> list[tuple[str, 
     methods = "mib" if smoke else "mib,mib_non_loss"
     throughput = ["--profile", "cpu-small", "--n-envs", "2", "--modes", "eager"] if smoke else ["--profile", "paper"]
     steps: list[tuple[str, list[str], float]] = [
-        ("cuda_tests", [python, "-m", "pytest", "-q", "-p", "no:cacheprovider", "tests/test_cuda.py"], 120),
+        (
+            "cuda_tests",
+            [python, "-m", "pytest", "-q", "-p", "no:cacheprovider", "tests/test_cuda.py", "-k", "not _losses_and_gradients"],
+            120,
+        ),
         (
             "training_throughput",
             [
@@ -167,10 +176,20 @@ def plan(args: argparse.Namespace, python: str, device: str) -> list[tuple[str, 
             90,
         ),
     ]
-    # TF32 (PyTorch's defaults: convolutions on, matmuls off): the eager MIB update with both on against both off.
-    for setting in ("off", "on"):
-        command = [python, "benchmarks/update_throughput.py", "--device", device, *timing, "--tf32", setting]
-        steps.append((f"tf32_{setting}", [*command, "--output", str(args.out / f"tf32_{setting}.json")], 35))
+    # The eager MIB update in fp32 (TF32 off), TF32 (PyTorch's default is convolutions on, matmuls off: both on here)
+    # and bf16 (TF32 off); then the equivalence tests of bf16 and of TF32 against fp32 on this GPU.
+    precision = [python, "benchmarks/update_throughput.py", "--device", device, *timing, "--methods", "mib"]
+    for setting, precisions in (("off", ["fp32", "bf16"]), ("on", ["fp32"])):
+        output = args.out / f"precision_tf32_{setting}.json"
+        steps.append(
+            (
+                f"precision_tf32_{setting}",
+                [*precision, "--precision", *precisions, "--tf32", setting, "--output", str(output)],
+                45,
+            )
+        )
+    test = [python, "-m", "pytest", "-q", "-p", "no:cacheprovider", "tests/test_cuda.py", "-k", "_losses_and_gradients"]
+    steps.append(("precision_equivalence_tests", [*test, f"--junitxml={JUNIT}"], 75))
     steps.append(
         (
             "fast_path_training",
@@ -184,6 +203,40 @@ def plan(args: argparse.Namespace, python: str, device: str) -> list[tuple[str, 
     return steps
 
 
+def equivalence_results() -> dict[str, bool]:
+    """Whether every bf16 and every TF32 equivalence test passed (and at least one ran), from pytest's JUnit XML."""
+    import xml.etree.ElementTree as ElementTree
+
+    if not JUNIT.exists():
+        return {"bf16": False, "tf32": False}
+    cases = list(ElementTree.parse(JUNIT).iter("testcase"))
+    results = {}
+    for name in ("bf16", "tf32"):
+        mine = [case for case in cases if f"test_{name}_" in case.get("name", "")]
+        results[name] = bool(mine) and not any(case.find(tag) is not None for case in mine for tag in ("failure", "error"))
+    return results
+
+
+def fastest_passing_precision(out: Path, summary: dict) -> str:
+    """The eager MIB update's steps/s in fp32, TF32 and bf16 (into ``summary``; their files removed, so that the
+    folder keeps to 8 files), and the fastest of them whose equivalence tests passed (fp32 is the reference)."""
+    speeds = {}
+    for setting, names in (("off", {"fp32": "mib/fp32/eager", "bf16": "mib/bf16/eager"}), ("on", {"tf32": "mib/fp32/eager"})):
+        path = out / f"precision_tf32_{setting}.json"
+        if path.exists():
+            measured = json.loads(path.read_text())["steps_per_second"]
+            speeds.update({precision: measured[variant] for precision, variant in names.items() if variant in measured})
+            path.unlink()
+    passed = {"fp32": True, **equivalence_results()}
+    eligible = [precision for precision in speeds if passed.get(precision)]
+    chosen = max(eligible, key=speeds.__getitem__) if eligible else "fp32"
+    summary["precision_eager_mib_steps_per_second"] = speeds
+    summary["precision_equivalence_passed"] = passed
+    summary["training_precision"] = chosen
+    print(f"eager MIB update, steps/s: {speeds}; equivalence tests passed: {passed}; training in {chosen}", flush=True)
+    return chosen
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--out", type=Path, default=BENCHMARKS / "results" / "gpu_check")
@@ -195,6 +248,7 @@ def main() -> None:
         "--smoke", action="store_true", help="without CUDA, every step shrunk: checks this script, measures nothing"
     )
     parser.add_argument("--train-only", action="store_true", help=argparse.SUPPRESS)  # the training step's subprocess
+    parser.add_argument("--precision", default="fp32", help=argparse.SUPPRESS)  # the training step's precision
     args = parser.parse_args()
     if not th.cuda.is_available() and not args.smoke:
         print(f"gpu_check: no CUDA device here (torch {th.__version__}, CUDA {th.version.cuda}): nothing to check.")
@@ -204,7 +258,7 @@ def main() -> None:
     os.environ.setdefault("MUJOCO_GL", "egl")
     args.out.mkdir(parents=True, exist_ok=True)
     if args.train_only:
-        train(args.out, args.train_steps, args.n_envs, args.train_seconds, smoke=args.smoke)
+        train(args.out, args.train_steps, args.n_envs, args.train_seconds, smoke=args.smoke, precision=args.precision)
         return
 
     deadline = time.monotonic() + 60 * args.minutes
@@ -225,16 +279,9 @@ def main() -> None:
 
     for name, command, budget in plan(args, sys.executable, device):
         if name == "fast_path_training":  # trains for what is left, less the time to write its files
-            command = [*command, "--train-seconds", f"{max(deadline - time.monotonic() - 40, 10):.0f}"]
+            chosen = fastest_passing_precision(args.out, summary)
+            command = [*command, "--train-seconds", f"{max(deadline - time.monotonic() - 40, 10):.0f}", "--precision", chosen]
         run_step(name, command, budget, deadline, log, summary)
-    tf32 = {}
-    for setting in ("off", "on"):
-        path = args.out / f"tf32_{setting}.json"
-        if path.exists():
-            tf32[setting] = json.loads(path.read_text())["steps_per_second"]["a_mib"]
-            path.unlink()  # the figure goes to the summary: the folder keeps to 8 files
-    if len(tf32) == 2:
-        summary["tf32_eager_mib_steps_per_second"] = {**tf32, "on_over_off": tf32["on"] / tf32["off"]}
     for name in ("update_throughput", "training_throughput"):
         path = args.out / f"{name}.json"
         if path.exists():

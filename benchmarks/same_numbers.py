@@ -142,7 +142,9 @@ def compare(reference: dict[str, dict[str, th.Tensor]], current: dict[str, dict[
         difference = max(float((old[k].double() - new[k].double()).abs().max()) if old[k].numel() else 0.0 for k in old)
         worst = max(worst, difference)
         added = sorted(k.removeprefix("metric/train/") for k in new.keys() - old.keys())
-        print(f"{run_name:28s} {len(old):4d} tensors  max |difference| {difference:.3g}" + (f"  (new: {added})" if added else ""))
+        print(
+            f"{run_name:28s} {len(old):4d} tensors  max |difference| {difference:.3g}" + (f"  (new: {added})" if added else "")
+        )
     return worst
 
 

@@ -7,7 +7,8 @@ frame-once replay buffer (on the GPU when it fits), one gradient step per collec
 ``learning_starts`` and a warm-up (which holds the compilation); then the variants take turns, ``--rounds`` times, at
 training for a fixed number of agent steps, and each keeps its median rate.
 
-Variants: {eager, compiled} x {n_envs 1, n_envs 8 in SubprocVecEnv}. From each rate the benchmark projects the
+Variants: {eager, compiled} x {n_envs 1, n_envs 8 in SubprocVecEnv} x ``--precision`` (fp32 by default; ``--precision
+fp32 bf16`` puts bf16 beside it, issue 16). From each rate the benchmark projects the
 minutes one paper run of each task would take (its environment steps over the action repeat, at the measured
 rate of Hurdle Walker Walk: the other tasks' envs cost about the same on a CPU renderer, less on a GPU).
 
@@ -16,6 +17,7 @@ steps, a 100K buffer, 1200 timed agent steps per variant).
 
     MUJOCO_GL=egl python benchmarks/training_throughput.py --profile cpu-small
     python benchmarks/training_throughput.py --profile paper --device cuda
+    MUJOCO_GL=egl python benchmarks/training_throughput.py --profile cpu-small --n-envs 1 --modes eager --precision fp32 bf16
 
 Results go to benchmarks/results/training_throughput_<profile>_<device>.json.
 """
@@ -52,7 +54,9 @@ PROFILES = {
 }
 
 
-def build(env_id: str, n_envs: int, compiled: bool, profile: dict, device: str, seed: int) -> sb3_mib.SAC:
+def build(
+    env_id: str, n_envs: int, compiled: bool, profile: dict, device: str, seed: int, precision: str = "fp32"
+) -> sb3_mib.SAC:
     """One variant, trained past ``learning_starts`` and the warm-up (which holds its compilation)."""
     vec_env_cls = SubprocVecEnv if n_envs > 1 else DummyVecEnv
     env = make_vec_env(env_id, n_envs=n_envs, seed=seed, vec_env_cls=vec_env_cls)
@@ -63,6 +67,7 @@ def build(env_id: str, n_envs: int, compiled: bool, profile: dict, device: str, 
         buffer_size=profile["buffer_size"],
         gradient_steps=-1,
         compile=compiled,
+        precision=precision,
         device=device,
         seed=seed,
     )
@@ -88,6 +93,7 @@ def main() -> None:
     parser.add_argument("--env", default="HurdleWalkerWalk-v0", help="the task timed (registered as sb3_mib/<env>)")
     parser.add_argument("--n-envs", type=int, nargs="+", default=[1, 8])
     parser.add_argument("--modes", nargs="+", choices=["eager", "compiled"], default=["eager", "compiled"])
+    parser.add_argument("--precision", nargs="+", choices=["fp32", "bf16"], default=["fp32"], help="precisions (fp32)")
     parser.add_argument("--device", default="auto")
     parser.add_argument("--rounds", type=int, default=3, help="timed windows per variant, alternating; the median is kept")
     parser.add_argument("--seed", type=int, default=0)
@@ -97,13 +103,17 @@ def main() -> None:
     profile = PROFILES[args.profile]
 
     models, results = {}, {}
-    for mode in args.modes:
-        for n_envs in args.n_envs:
-            variant = f"{mode}/n_envs={n_envs}"
-            started = time.perf_counter()
-            models[variant] = build(f"sb3_mib/{args.env}", n_envs, mode == "compiled", profile, device, args.seed)
-            results[variant] = {"seconds_before_timing": time.perf_counter() - started, "samples": []}
-            print(f"{variant:20s} ready after {results[variant]['seconds_before_timing']:.0f} s", flush=True)
+    for precision in args.precision:
+        for mode in args.modes:
+            for n_envs in args.n_envs:
+                # fp32 variants keep their names from before --precision existed
+                variant = f"{mode}/n_envs={n_envs}" + ("" if precision == "fp32" else f"/{precision}")
+                started = time.perf_counter()
+                models[variant] = build(
+                    f"sb3_mib/{args.env}", n_envs, mode == "compiled", profile, device, args.seed, precision
+                )
+                results[variant] = {"seconds_before_timing": time.perf_counter() - started, "samples": []}
+                print(f"{variant:20s} ready after {results[variant]['seconds_before_timing']:.0f} s", flush=True)
     # Rounds alternate the variants, so that a change in the machine's speed hits all of them alike.
     for _ in range(args.rounds):
         for variant, model in models.items():
@@ -148,7 +158,11 @@ def main() -> None:
         "numpy": np.__version__,
     }
     output = (
-        args.output or Path(__file__).parent / "results" / f"training_throughput_{args.profile}_{device.split(':')[0]}.json"
+        args.output
+        or Path(__file__).parent
+        / "results"
+        / f"training_throughput_{args.profile}_{device.split(':')[0]}"
+        f"{'' if args.precision == ['fp32'] else '_' + '_'.join(args.precision)}.json"
     )
     output.parent.mkdir(parents=True, exist_ok=True)
     output.write_text(json.dumps(report, indent=2))

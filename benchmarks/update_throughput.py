@@ -89,9 +89,7 @@ def build(variant: str, env: gym.Env, batch_size: int, device: str):
         return stable_baselines3.SAC("MultiInputPolicy", env, policy_kwargs=policy_kwargs, **common)
     if variant.count("/") == 2:  # method/precision/mode
         name, precision, mode = variant.split("/")
-        return make(
-            name, env, replay_buffer_class=DictReplayBuffer, compile=mode == "compiled", precision=precision, **common
-        )
+        return make(name, env, replay_buffer_class=DictReplayBuffer, compile=mode == "compiled", precision=precision, **common)
     if variant.endswith(("/eager", "/compiled")):
         name, mode = variant.split("/")
         return make(name, env, replay_buffer_class=DictReplayBuffer, compile=mode == "compiled", **common)

@@ -15,6 +15,7 @@ but SAC-AE's code (which the paper says it uses) has stride 2 in the first; we f
 
 from __future__ import annotations
 
+import contextlib
 import copy
 from collections.abc import Sequence
 from typing import Any, TypeVar
@@ -51,14 +52,17 @@ ExtractorT = TypeVar("ExtractorT", bound=nn.Module)
 class _FusedConvReLU(th.autograd.Function):
     """``relu(conv2d(x))`` as one oneDNN kernel (ReLU as a post-op) on CPU bf16, with aten's backward.
 
-    Eager bf16 on CPU spends a fifth of the encoder's time in separate ReLU passes over the feature maps; fused, each
+    The separate in-place ReLUs took 14% of the eager bf16 MIB step on our CPU (torch.profiler); fused, each feature
     map is written once. Only where it applies (CPU, bf16, eager): compiled code fuses on its own, and fp32 keeps
     aten's kernels, so that its numbers stay the same to the bit.
     """
 
     @staticmethod
     def forward(ctx: Any, images: th.Tensor, weight: th.Tensor, bias: th.Tensor, stride: int) -> th.Tensor:
-        maps = th.ops.mkldnn._convolution_pointwise(images, weight, bias, [0, 0], [stride, stride], [1, 1], 1, "relu", [None], "")
+        no_padding, no_dilation, groups = [0, 0], [1, 1], 1
+        maps = th.ops.mkldnn._convolution_pointwise(
+            images, weight, bias, no_padding, [stride, stride], no_dilation, groups, "relu", [None], ""
+        )
         ctx.save_for_backward(images, weight, maps)
         ctx.stride = stride
         return maps
@@ -108,29 +112,32 @@ class ConvEncoder(nn.Module):
     def forward(self, image: th.Tensor) -> th.Tensor:
         # `image` is already scaled to [0, 1] by SB3's preprocess_obs.
         image = image.contiguous(memory_format=th.channels_last)
-        if self.detach_convs:
-            with th.no_grad():
-                maps = self._trunk(image)
-        else:
+        with th.no_grad() if self.detach_convs else contextlib.nullcontext():
             maps = self._trunk(image)
-        return self.head[2](self.head[1](self._flat_linear(maps)))
+        _, norm, tanh = self.head
+        return tanh(norm(self._flat_linear(maps)))
 
     def _trunk(self, image: th.Tensor) -> th.Tensor:
+        """The conv trunk's feature maps ``[B, C, H, W]`` (channels-last in memory)."""
         if not _fusable(image):
             return self.convs(image)
-        for conv in self.convs[::2]:
-            assert isinstance(conv, nn.Conv2d)
+        for conv in list(self.convs)[::2]:
+            assert isinstance(conv, nn.Conv2d) and conv.bias is not None
             image = _FusedConvReLU.apply(image, conv.weight.to(image.dtype), conv.bias.to(image.dtype), conv.stride[0])
         return image
 
     def _flat_linear(self, maps: th.Tensor) -> th.Tensor:
-        """The head's Linear on the flattened feature maps, in their (channels-last) memory order: no copy."""
+        """The head's Linear on the flattened maps. fp32: SAC-AE's flatten (C, H, W), a copy of channels-last maps.
+        bf16: the maps read in their memory order (H, W, C), no copy, and the weight's columns permuted to match
+        (a tenth of the maps' size): the same function."""
         linear = self.head[0]
+        assert isinstance(linear, nn.Linear)
         if maps.dtype == th.float32:
             return linear(maps.flatten(1))
         channels, height, width = self.maps_shape
-        weight = linear.weight.to(maps.dtype).view(-1, channels, height, width).permute(0, 2, 3, 1).reshape(linear.out_features, -1)
-        return F.linear(maps.permute(0, 2, 3, 1).reshape(maps.shape[0], -1), weight, linear.bias.to(maps.dtype))
+        weight = linear.weight.to(maps.dtype).view(-1, channels, height, width).permute(0, 2, 3, 1)
+        flat_maps = maps.permute(0, 2, 3, 1).reshape(maps.shape[0], -1)
+        return F.linear(flat_maps, weight.reshape(linear.out_features, -1), linear.bias.to(maps.dtype))
 
 
 def tied_conv_copy(extractor: ExtractorT) -> ExtractorT:

@@ -135,3 +135,22 @@ def test_a_loaded_model_compiles_its_step_again_and_trains_as_eager(tmp_path):
 def test_compile_refuses_sb3_policies():
     with pytest.raises(ValueError, match="compile=False"):
         SAC("MultiInputPolicy", TinyMultimodalEnv(), compile=True, buffer_size=100)
+
+
+def test_inductor_step_in_bf16_matches_bf16_eager_up_to_rounding():
+    """bf16 compiled is bf16 eager with other roundings: inductor computes the pointwise chains between the bf16
+    matmuls in fp32. The same losses within bf16's tolerance, and parameters that moved the same way."""
+    eager, compiled = build("mib", False, precision="bf16"), build("mib", {"fullgraph": True}, precision="bf16")
+    start = tensors(eager)
+    train(eager)
+    train(compiled)
+    after_eager, after_compiled = tensors(eager), tensors(compiled)
+    for key in start:
+        if key.startswith("policy.") and "target" not in key:
+            moved_eager, moved_compiled = after_eager[key] - start[key], after_compiled[key] - start[key]
+            if moved_eager.abs().max() > 1e-4:  # the cosine of two moves, where there is a move
+                cosine = th.nn.functional.cosine_similarity(moved_compiled.flatten(), moved_eager.flatten(), dim=0)
+                assert cosine > 0.9, (key, cosine.item())
+    logged_eager, logged_compiled = eager.logger.name_to_value, compiled.logger.name_to_value
+    for key in ("train/critic_loss", "train/info_nce", "train/kl", "train/actor_loss"):
+        assert logged_compiled[key] == pytest.approx(logged_eager[key], rel=0.05, abs=0.02), key

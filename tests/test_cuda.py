@@ -10,6 +10,7 @@ import pytest
 import torch as th
 from test_buffers import fake_stream, fill, make_spaces
 from test_compile import assert_same_training
+from test_precision import compare_one_minibatch
 
 from sb3_mib.buffers import FrameStackReplayBuffer
 
@@ -55,3 +56,13 @@ def test_gpu_resident_buffer_gives_the_host_buffers_batches(n_envs):
         assert th.equal(gpu.next_observations[key].cpu(), host.next_observations[key])
     sampled = on_gpu.sample(64)  # indices drawn on the GPU
     assert sampled.observations["image"].is_cuda and sampled.observations["image"].dtype == th.uint8
+
+
+@pytest.mark.parametrize("name", ["mib", "drq_sac", "db_sac", "mummi_sac"])
+def test_bf16_losses_and_gradients_match_fp32_on_cuda(name):
+    compare_one_minibatch(name, device="cuda")
+
+
+@pytest.mark.parametrize("name", ["mib", "drq_sac", "db_sac", "mummi_sac"])
+def test_tf32_losses_and_gradients_match_fp32_on_cuda(name):
+    compare_one_minibatch(name, tf32=True, device="cuda")

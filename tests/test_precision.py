@@ -27,6 +27,7 @@ GRADIENT_COSINE = 0.98
 
 
 def build(name: str, precision: str, env=None, **overrides):
+    """A contender on the tiny env (noise frames unless ``env``), in ``precision``, not yet trained."""
     return make(
         name,
         env or NoisyImageEnv(),
@@ -62,13 +63,22 @@ def one_step(model, data) -> tuple[dict[str, float], dict[str, th.Tensor], dict[
     return {k: v.item() for k, v in metrics.items()}, grads, {k: v.dtype for k, v in metrics.items()}
 
 
-@pytest.mark.parametrize("name", sorted(CONTENDERS))
-def test_bf16_losses_and_gradients_match_fp32_on_one_minibatch(name):
-    fp32, bf16 = twins(name)
+def compare_one_minibatch(name: str, tf32: bool = False, **overrides) -> None:
+    """One minibatch through ``name`` in fp32 and in bf16 (or, with ``tf32``, fp32 with TF32 matmuls on CUDA): every
+    metric fp32 and within tolerance, every gradient fp32 and in the same direction."""
+    fp32, bf16 = twins(name, **overrides)
     np.random.seed(0)
     data = fp32.replay_buffer.sample(BATCH)
     expected, expected_grads, _ = one_step(fp32, data)
-    actual, actual_grads, dtypes = one_step(bf16, data)
+    if tf32:
+        flags = th.backends.cuda.matmul.allow_tf32, th.backends.cudnn.allow_tf32
+        th.backends.cuda.matmul.allow_tf32 = th.backends.cudnn.allow_tf32 = True
+        try:
+            actual, actual_grads, dtypes = one_step(fp32, data)
+        finally:
+            th.backends.cuda.matmul.allow_tf32, th.backends.cudnn.allow_tf32 = flags
+    else:
+        actual, actual_grads, dtypes = one_step(bf16, data)
     assert actual.keys() == expected.keys()
     assert all(dtype == th.float32 for dtype in dtypes.values()), dtypes  # every loss (and metric) is fp32
     for key, value in expected.items():
@@ -83,6 +93,11 @@ def test_bf16_losses_and_gradients_match_fp32_on_one_minibatch(name):
             continue
         cosine = th.nn.functional.cosine_similarity(actual_grads[role], grad, dim=0).item()
         assert cosine > GRADIENT_COSINE, (role, cosine)
+
+
+@pytest.mark.parametrize("name", sorted(CONTENDERS))
+def test_bf16_losses_and_gradients_match_fp32_on_one_minibatch(name):
+    compare_one_minibatch(name)
 
 
 def test_bf16_gradients_match_fp32_with_sac_ae_actor_encoder():

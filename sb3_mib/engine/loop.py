@@ -33,6 +33,7 @@ __all__ = ["NonFiniteMetricError", "StepLoopSAC"]
 class NonFiniteMetricError(FloatingPointError):
     """A training metric (a loss, a gradient norm) was NaN or infinite: the run diverged."""
 
+
 SelfStepLoopSAC = TypeVar("SelfStepLoopSAC", bound="StepLoopSAC")
 
 
