@@ -10,11 +10,16 @@ interleaved step by step on identical trajectories, so that other load on the ma
   renders with no wrapper (the baseline of the ``env/raw`` ratio);
 - ``raw_render``: the same loop rendering with ``physics.render(H, W, camera_id=...)`` each step, the
   usual dm_control idiom, which builds a new ``Camera`` (and ``MjvScene``) per call;
+- ``env4``: the same env with all four sensors (``sensors=("image", "proprio", "touch", "depth")``, issue 19:
+  the feet's touch sensors and the depth read from the colour image's render pass), interleaved with the three
+  above on the same trajectory (touch sensors leave the dynamics alone, which the run checks);
 - ``subproc``: SB3's ``SubprocVecEnv`` with 2 workers (agent steps of both workers per second);
-- ``render/s``, ``seg/s``: egocentric RGB and segmentation renders per second alone (no physics).
+- ``render/s``, ``seg/s``, ``rgbd/s``: egocentric RGB, segmentation and one-pass RGB + depth renders per second
+  alone (no physics).
 
-It prints ``env/raw`` (the wrapper's cost; target >= 0.9) and ``subproc/env`` and writes everything to
-JSON. Usage::
+It prints ``env/raw`` (the wrapper's cost; target >= 0.9), ``4-sens`` (how much slower per step the four
+sensors are than the default pair: ``env / env4 - 1``; target <= 15 % in paper quality) and ``subproc/env``, and
+writes everything to JSON. Usage::
 
     MUJOCO_GL=egl python benchmarks/env_throughput.py --steps 100 [--tasks HurdleWalkerWalk-v0 ...] [--out PATH]
 """
@@ -38,6 +43,8 @@ from sb3_mib.envs.registration import TASK_IDS
 
 DEFAULT_TASKS = ("HurdleWalkerWalk-v0", "HurdleWalkerRun-v0", "HurdleCheetahRun-v0", "AntEmpty-v0")
 FAST_FLAGS = {"shadow": False, "reflection": False, "skybox": False}
+ALL_SENSORS = ("image", "proprio", "touch", "depth")
+SENSORS_SLOWDOWN_MAX = 0.15  # issue 19's target for all four sensors against the default pair, paper quality
 
 
 def make_actions(env_id: str, steps: int, seed: int = 0) -> np.ndarray:
@@ -107,51 +114,72 @@ class RawLoop:
         self.dm_env.close()
 
 
-def bench_paired(env_id: str, quality: str, steps: int, image_size: int, seed: int = 0) -> dict[str, float]:
-    """Agent steps per second of the env, the raw loop and the ``physics.render`` loop, interleaved step by step.
+def bench_paired(
+    env_id: str, quality: str, steps: int, image_size: int, seed: int = 0, sensors: bool = True
+) -> dict[str, float]:
+    """Agent steps per second of the env, the raw loop, the ``physics.render`` loop and (``sensors``) the env with
+    all four sensors, interleaved step by step.
 
-    The three replay the same actions from the same seed (identical trajectories, hence identical scenes
+    They replay the same actions from the same seed (identical trajectories, hence identical scenes
     to render) and take turns at every step, in a rotating order, so that load from other processes and
-    the cost of switching GL contexts hit all three alike.
+    the cost of switching GL contexts hit all of them alike.
     """
-    env = gym.make(env_id, render_quality=quality, image_size=image_size)
-    env.reset(seed=seed)
+    envs = [gym.make(env_id, render_quality=quality, image_size=image_size)]
+    if sensors:
+        envs.append(gym.make(env_id, render_quality=quality, image_size=image_size, sensors=ALL_SENSORS))
+    for env in envs:
+        env.reset(seed=seed)
     raw = RawLoop(env_id, quality, image_size, persistent_camera=True, seed=seed)
     raw_render = RawLoop(env_id, quality, image_size, persistent_camera=False, seed=seed)
 
-    def env_step(action: np.ndarray) -> None:
-        _, _, terminated, truncated, _ = env.step(action)
-        if terminated or truncated:
-            env.reset()
+    def stepper(env: gym.Env) -> Any:
+        def env_step(action: np.ndarray) -> None:
+            _, _, terminated, truncated, _ = env.step(action)
+            if terminated or truncated:
+                env.reset()
 
-    loops = [env_step, raw.step, raw_render.step]
-    times = [0.0, 0.0, 0.0]
+        return env_step
+
+    loops = [stepper(envs[0]), raw.step, raw_render.step] + [stepper(env) for env in envs[1:]]
+    times = [0.0] * len(loops)
     clock = time.perf_counter
     for step, action in enumerate(make_actions(env_id, steps, seed)):
         # Rotate who goes first: a loop that follows another one's GL work pays for the context switch.
-        for k in range(3):
-            which = (step + k) % 3
+        for k in range(len(loops)):
+            which = (step + k) % len(loops)
             start = clock()
             loops[which](action)
             times[which] += clock() - start
-    t_env, t_raw, t_render = times
-    assert np.array_equal(env.unwrapped.physics.data.qpos, raw.physics.data.qpos), "the loops diverged"
-    for closable in (env, raw, raw_render):
+    for env in envs:
+        assert np.array_equal(env.unwrapped.physics.data.qpos, raw.physics.data.qpos), "the loops diverged"
+    for closable in (*envs, raw, raw_render):
         closable.close()
-    return {"env_sps": steps / t_env, "raw_sps": steps / t_raw, "raw_render_sps": steps / t_render}
+    out = {"env_sps": steps / times[0], "raw_sps": steps / times[1], "raw_render_sps": steps / times[2]}
+    if sensors:
+        out["env4_sps"] = steps / times[3]
+        out["four_sensors_slowdown"] = times[3] / times[0] - 1.0  # per step, against the default pair
+    return out
 
 
 def bench_render(env_id: str, quality: str, n: int, image_size: int) -> dict[str, float]:
-    """Egocentric renders per second alone (RGB and segmentation), no physics, from the env's camera."""
+    """Egocentric renders per second alone (RGB, segmentation, one-pass RGB + depth), no physics, from the env's camera."""
+    from sb3_mib.envs.rendering import ColourDepthReader
+
     env = gym.make(env_id, render_quality=quality, image_size=image_size)
     env.reset(seed=0)
     camera = env.unwrapped.camera
+    reader = ColourDepthReader(env.unwrapped.physics, camera)
+    renders = {
+        "renders_per_s": camera.render,
+        "segmentation_renders_per_s": lambda: camera.render(segmentation=True),
+        "colour_depth_renders_per_s": reader.render,
+    }
     out = {}
-    for key, segmentation in (("renders_per_s", False), ("segmentation_renders_per_s", True)):
-        camera.render(segmentation=segmentation)
+    for key, render in renders.items():
+        render()
         start = time.perf_counter()
         for _ in range(n):
-            camera.render(segmentation=segmentation)
+            render()
         out[key] = n / (time.perf_counter() - start)
     env.close()
     return out
@@ -194,6 +222,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     parser.add_argument("--tasks", nargs="+", default=list(DEFAULT_TASKS), help="env ids without the sb3_mib/ namespace")
     parser.add_argument("--qualities", nargs="+", default=["paper", "fast"], choices=["paper", "fast"])
     parser.add_argument("--no-subproc", action="store_true", help="skip the SubprocVecEnv measurement")
+    parser.add_argument("--no-sensors", action="store_true", help="skip the four-sensor env (touch and depth)")
     parser.add_argument("--out", type=Path, default=Path(__file__).parent / "results" / "env_throughput.json")
     args = parser.parse_args(argv)
 
@@ -201,18 +230,21 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         "steps": args.steps,
         "image_size": args.image_size,
         "unit": "agent steps per second (one agent step = action_repeat control steps + 1 egocentric render)",
+        "four_sensors": list(ALL_SENSORS),
+        "four_sensors_slowdown_max": SENSORS_SLOWDOWN_MAX,
         "machine": {"cpus": os.cpu_count(), "platform": platform.platform(), "MUJOCO_GL": os.environ.get("MUJOCO_GL")},
         "tasks": {},
     }
     header = (
-        f"{'task':<22} {'quality':<6} {'raw_render':>10} {'raw':>8} {'env':>8} {'env/raw':>8} {'subproc2':>9} {'sub/env':>8}"
+        f"{'task':<22} {'quality':<6} {'raw_render':>10} {'raw':>8} {'env':>8} {'env/raw':>8} {'env4':>8} {'4-sens':>7} "
+        f"{'subproc2':>9} {'sub/env':>8} {'render/s':>9} {'seg/s':>7} {'rgbd/s':>7}"
     )
     print(header)
     print("-" * len(header))
     for name in args.tasks:
         env_id = f"sb3_mib/{name}"
         for quality in args.qualities:
-            paired = bench_paired(env_id, quality, args.steps, args.image_size)
+            paired = bench_paired(env_id, quality, args.steps, args.image_size, sensors=not args.no_sensors)
             renders = bench_render(env_id, quality, args.steps, args.image_size)
             raw, env_sps, raw_render = paired["raw_sps"], paired["env_sps"], paired["raw_render_sps"]
             sub = None if args.no_subproc else bench_subproc(env_id, quality, args.steps, args.image_size)
@@ -221,6 +253,8 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
                 "raw_sps": raw,
                 "env_sps": env_sps,
                 "env_over_raw": env_sps / raw,
+                "env4_sps": paired.get("env4_sps"),
+                "four_sensors_slowdown": paired.get("four_sensors_slowdown"),
                 "subproc2_sps": sub,
                 **renders,
             }
@@ -229,7 +263,14 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
             sub_txt = "-" if sub is None else f"{sub:9.1f}"
             ratio_txt = "-" if sub is None else f"{sub / env_sps:8.2f}"
             speeds = f"{raw_render:10.1f} {raw:8.1f} {env_sps:8.1f} {env_sps / raw:8.2f}"
-            render_txt = f"{renders['renders_per_s']:9.1f} {renders['segmentation_renders_per_s']:7.1f}"
+            if "env4_sps" in paired:
+                speeds += f" {paired['env4_sps']:8.1f} {paired['four_sensors_slowdown']:+7.1%}"
+            else:
+                speeds += f" {'-':>8} {'-':>7}"
+            render_txt = (
+                f"{renders['renders_per_s']:9.1f} {renders['segmentation_renders_per_s']:7.1f}"
+                f" {renders['colour_depth_renders_per_s']:7.1f}"
+            )
             print(f"{name:<22} {quality:<6} {speeds} {sub_txt:>9} {ratio_txt:>8} {render_txt}", flush=True)
     for name, rows in results["tasks"].items():
         if "paper" in rows and "fast" in rows:

@@ -166,7 +166,7 @@ def grid_specs(
     The ``None`` arguments keep the profile's values.
 
     :param small: shrink the hidden layers (the cpu-small profile)
-    :param env_kwargs: env options merged over the profile's
+    :param env_kwargs: env options merged over the profile's and each method's own (``CONTENDERS[m].env_kwargs``)
     :param params: constructor arguments merged over the profile's
     """
     specs = []
@@ -188,7 +188,7 @@ def grid_specs(
                         env_steps=profile.env_steps[task] if env_steps is None else env_steps,
                         eval_every=profile.eval_every if eval_every is None else eval_every,
                         eval_episodes=profile.eval_episodes if eval_episodes is None else eval_episodes,
-                        env_kwargs={**profile.env_kwargs, **(env_kwargs or {})},
+                        env_kwargs={**profile.env_kwargs, **CONTENDERS[method].env_kwargs, **(env_kwargs or {})},
                         overrides=overrides,
                         device=device,
                     )

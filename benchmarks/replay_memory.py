@@ -10,6 +10,10 @@ Both buffers are built at ``--capacity`` transitions (default 10K) with the pape
   from :func:`sb3_mib.buffers.frame_stack_memory_bytes` is printed beside the extrapolation.
 - sample(): seconds per call at batch 128 and 512, median over interleaved rounds (the machine may be shared).
 
+The same is measured for the four-sensor layout of issue 19 (``sensors=("image", "proprio", "touch", "depth")``:
+image 9x84x84 and depth 3x84x84 uint8, both stored frame by frame, proprio 20 and touch 2 float32), reported under
+``four_sensors`` in the JSON (``--layouts paper`` skips it).
+
 Run: ``python benchmarks/replay_memory.py`` (writes ``benchmarks/results/replay_memory.json``).
 """
 
@@ -21,6 +25,7 @@ import platform
 import time
 from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import stable_baselines3
@@ -31,16 +36,27 @@ from stable_baselines3.common.buffers import DictReplayBuffer
 from sb3_mib.buffers import FrameStackReplayBuffer, frame_stack_memory_bytes, replay_buffer_nbytes
 
 FRAME_STACK, FRAME_SHAPE, PROPRIO, ACTION = 3, (3, 84, 84), 20, 6
+# The layouts measured: image keys -> the shape of one frame, vector keys -> their length.
+LAYOUTS: dict[str, dict[str, dict[str, Any]]] = {
+    "paper": {"images": {"image": FRAME_SHAPE}, "vectors": {"proprio": PROPRIO}},
+    "four_sensors": {"images": {"image": FRAME_SHAPE, "depth": (1, 84, 84)}, "vectors": {"proprio": PROPRIO, "touch": 2}},
+}
+
+
+def layout_spaces(layout: str = "paper") -> tuple[spaces.Dict, spaces.Box]:
+    """The observation and action spaces of a layout (walker: proprio 20, touch 2, action 6)."""
+    images, vectors = LAYOUTS[layout]["images"], LAYOUTS[layout]["vectors"]
+    obs = {key: spaces.Box(0, 255, (FRAME_STACK * shape[0], *shape[1:]), np.uint8) for key, shape in images.items()}
+    obs.update({key: spaces.Box(-np.inf, np.inf, (n,), np.float32) for key, n in vectors.items()})
+    return spaces.Dict(obs), spaces.Box(-1, 1, (ACTION,), np.float32)
 
 
 def paper_spaces() -> tuple[spaces.Dict, spaces.Box]:
     """The paper's observation and action spaces (walker: proprio 20, action 6)."""
-    image = spaces.Box(0, 255, (FRAME_STACK * FRAME_SHAPE[0], *FRAME_SHAPE[1:]), np.uint8)
-    proprio = spaces.Box(-np.inf, np.inf, (PROPRIO,), np.float32)
-    return spaces.Dict({"image": image, "proprio": proprio}), spaces.Box(-1, 1, (ACTION,), np.float32)
+    return layout_spaces("paper")
 
 
-def fill(buffers: list, n_steps: int, episode_length: int, seed: int = 0) -> float:
+def fill(buffers: list, n_steps: int, episode_length: int, seed: int = 0, layout: str = "paper") -> float:
     """
     Add ``n_steps`` transitions of one env to every buffer, frames stacked oldest first, reset stack = copies.
 
@@ -48,22 +64,25 @@ def fill(buffers: list, n_steps: int, episode_length: int, seed: int = 0) -> flo
     :param n_steps: transitions
     :param episode_length: steps per episode (termination and truncation alternate)
     :param seed: RNG seed
+    :param layout: a key of ``LAYOUTS``
     :return: seconds per add of the first buffer
     """
     rng = np.random.default_rng(seed)
-    pool = rng.integers(0, 256, (257, *FRAME_SHAPE), dtype=np.uint8)  # frames drawn from a pool: filling stays quick
+    images, vectors = LAYOUTS[layout]["images"], LAYOUTS[layout]["vectors"]
+    # Frames drawn from a pool: filling stays quick.
+    pools = {key: rng.integers(0, 256, (257, *shape), dtype=np.uint8) for key, shape in images.items()}
     add_time = 0.0
-    stack = np.repeat(pool[:1], FRAME_STACK, axis=0)
-    proprio = rng.normal(size=(1, PROPRIO)).astype(np.float32)
+    stacks = {key: np.repeat(pool[:1], FRAME_STACK, axis=0) for key, pool in pools.items()}
+    vector_obs = {key: rng.normal(size=(1, n)).astype(np.float32) for key, n in vectors.items()}
     for step in range(n_steps):
         end = (step + 1) % episode_length == 0
-        next_stack = np.concatenate([stack[1:], pool[(step + 1) % len(pool)][None]])
+        next_stacks = {
+            key: np.concatenate([stacks[key][1:], pool[(step + 1) % len(pool)][None]]) for key, pool in pools.items()
+        }
+        next_vectors = {key: rng.normal(size=(1, n)).astype(np.float32) for key, n in vectors.items()}
         args = (
-            {"image": stack.reshape(1, -1, *FRAME_SHAPE[1:]), "proprio": proprio},
-            {
-                "image": next_stack.reshape(1, -1, *FRAME_SHAPE[1:]),
-                "proprio": rng.normal(size=(1, PROPRIO)).astype(np.float32),
-            },
+            {**{key: stack.reshape(1, -1, *stack.shape[2:]) for key, stack in stacks.items()}, **vector_obs},
+            {**{key: stack.reshape(1, -1, *stack.shape[2:]) for key, stack in next_stacks.items()}, **next_vectors},
             rng.uniform(-1, 1, (1, ACTION)).astype(np.float32),
             rng.normal(size=1).astype(np.float32),
             np.array([end]),
@@ -74,8 +93,11 @@ def fill(buffers: list, n_steps: int, episode_length: int, seed: int = 0) -> flo
             buffer.add(*args)
             if i == 0:
                 add_time += time.perf_counter() - start
-        stack = np.repeat(pool[(step + 2) % len(pool)][None], FRAME_STACK, axis=0) if end else next_stack
-        proprio = args[1]["proprio"]
+        if end:
+            stacks = {key: np.repeat(pool[(step + 2) % len(pool)][None], FRAME_STACK, axis=0) for key, pool in pools.items()}
+        else:
+            stacks = next_stacks
+        vector_obs = next_vectors
     return add_time / n_steps
 
 
@@ -89,19 +111,12 @@ def time_sample(sample: Callable[[int], object], batch_size: int, calls: int) ->
     return (time.perf_counter() - start) / calls
 
 
-def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--capacity", type=int, default=10_000, help="transitions actually allocated and filled")
-    parser.add_argument("--episode-length", type=int, default=500, help="agent steps per episode")
-    parser.add_argument("--rounds", type=int, default=7, help="interleaved timing rounds (median reported)")
-    parser.add_argument("--calls", type=int, default=30, help="sample() calls per round")
-    parser.add_argument("--out", type=Path, default=Path(__file__).parent / "results" / "replay_memory.json")
-    args = parser.parse_args()
-
-    obs_space, action_space = paper_spaces()
+def measure(layout: str, args: argparse.Namespace) -> dict[str, Any]:
+    """Build, fill and time both buffers for one layout; print its table and return its results."""
+    obs_space, action_space = layout_spaces(layout)
     ours = FrameStackReplayBuffer(args.capacity, obs_space, action_space, device="cpu", frame_stack=FRAME_STACK)
     ref = DictReplayBuffer(args.capacity, obs_space, action_space, device="cpu")
-    add_seconds = fill([ours, ref], args.capacity, args.episode_length)
+    add_seconds = fill([ours, ref], args.capacity, args.episode_length, layout=layout)
     assert ours.full and ref.full and ours.valid_size() == args.capacity
 
     memory: dict[str, dict[str, float]] = {}
@@ -128,6 +143,7 @@ def main() -> None:
             per_buffer["DictReplayBuffer"].append(time_sample(ref.sample, batch_size, args.calls))
     sample_time = {str(b): {name: float(np.median(t)) for name, t in per_buffer.items()} for b, per_buffer in timings.items()}
 
+    print(f"layout {layout}: {', '.join(f'{key} {space.shape} {space.dtype}' for key, space in obs_space.spaces.items())}")
     print(f"capacity built and filled: {args.capacity} transitions (1 env, episodes of {args.episode_length} steps)")
     print(f"{'':26}{'bytes/transition':>18}{'GB at 100K':>12}{'GB at 1M':>10}")
     for name, m in memory.items():
@@ -146,10 +162,48 @@ def main() -> None:
             f"sample({b}): FrameStackReplayBuffer {ours_t * 1e3:.2f} ms, DictReplayBuffer {ref_t * 1e3:.2f} ms, "
             f"ratio {ours_t / ref_t:.2f}x (median of {args.rounds} rounds of {args.calls} calls)"
         )
+    return {
+        "observation": {
+            # As before issue 19: images as [C, H, W], vectors as their length.
+            **{key: list(space.shape) if len(space.shape) > 1 else space.shape[0] for key, space in obs_space.spaces.items()},
+            **{f"{key}_dtype": str(space.dtype) for key, space in obs_space.spaces.items()},
+            "frame_stack": FRAME_STACK,
+            "action": ACTION,
+        },
+        "memory": memory,
+        "memory_ratio_dict_over_ours": ratio,
+        "add_seconds_per_transition": add_seconds,
+        "sample_seconds_per_call": sample_time,
+        "sample_time_ratio_ours_over_dict": {
+            b: t["FrameStackReplayBuffer"] / t["DictReplayBuffer"] for b, t in sample_time.items()
+        },
+    }
 
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--capacity", type=int, default=10_000, help="transitions actually allocated and filled")
+    parser.add_argument("--episode-length", type=int, default=500, help="agent steps per episode")
+    parser.add_argument("--rounds", type=int, default=7, help="interleaved timing rounds (median reported)")
+    parser.add_argument("--calls", type=int, default=30, help="sample() calls per round")
+    parser.add_argument("--layouts", nargs="+", default=list(LAYOUTS), choices=list(LAYOUTS), help="layouts to measure")
+    parser.add_argument("--out", type=Path, default=Path(__file__).parent / "results" / "replay_memory.json")
+    args = parser.parse_args()
+
+    measured = {}
+    for i, layout in enumerate(args.layouts):
+        if i:
+            print()
+        measured[layout] = measure(layout, args)
+
+    # The paper's layout at the top level, as before; the four-sensor one under its name.
+    main_layout = "paper" if "paper" in measured else args.layouts[0]
+    top = measured[main_layout]
     results = {
         "command": "python benchmarks/replay_memory.py "
-        + " ".join(f"--{k.replace('_', '-')} {v}" for k, v in vars(args).items() if k != "out"),
+        + " ".join(
+            f"--{k.replace('_', '-')} {' '.join(v) if isinstance(v, list) else v}" for k, v in vars(args).items() if k != "out"
+        ),
         "date_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
         "machine": {
             "cpu": platform.processor() or platform.machine(),
@@ -159,25 +213,14 @@ def main() -> None:
             "torch": th.__version__,
             "stable_baselines3": stable_baselines3.__version__,
         },
-        "observation": {
-            "image": [9, 84, 84],
-            "image_dtype": "uint8",
-            "frame_stack": FRAME_STACK,
-            "proprio": PROPRIO,
-            "proprio_dtype": "float32",
-            "action": ACTION,
-        },
+        "layout": main_layout,
+        "observation": top["observation"],
         "capacity_built": args.capacity,
         "extrapolation": "bytes = sum of the filled buffer's numpy nbytes / capacity_built * N (linear); "
         "exact_layout = frame_stack_memory_bytes(N) without allocating",
-        "memory": memory,
-        "memory_ratio_dict_over_ours": ratio,
-        "add_seconds_per_transition": add_seconds,
-        "sample_seconds_per_call": sample_time,
-        "sample_time_ratio_ours_over_dict": {
-            b: t["FrameStackReplayBuffer"] / t["DictReplayBuffer"] for b, t in sample_time.items()
-        },
+        **{key: value for key, value in top.items() if key != "observation"},
         "targets": {"GB_at_100000_max": 2.2, "memory_ratio_min": 5.5, "sample_time_ratio_max": 1.2},
+        **{layout: values for layout, values in measured.items() if layout != main_layout},
     }
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(results, indent=2) + "\n")

@@ -125,7 +125,8 @@ def run(name: str, actor_encoder: str) -> dict[str, th.Tensor]:
 def collect() -> dict[str, dict[str, th.Tensor]]:
     from sb3_mib.baselines.registry import CONTENDERS
 
-    return {f"{name}/{mode}": run(name, mode) for name in CONTENDERS for mode in ("shared", "sac_ae")}
+    names = [name for name, contender in CONTENDERS.items() if not getattr(contender, "env_kwargs", None)]  # 2 sensors
+    return {f"{name}/{mode}": run(name, mode) for name in names for mode in ("shared", "sac_ae")}
 
 
 def compare(reference: dict[str, dict[str, th.Tensor]], current: dict[str, dict[str, th.Tensor]]) -> float:

@@ -9,9 +9,12 @@ It runs the three commands of the full pipeline in turn, printing each one so it
    (what the curve must clear to show that anything was learned).
 
 The scale-down from the paper, stated because results at this size say nothing about the paper's numbers:
-2000 agent steps (4000 environment steps, against the paper's 500K), 48x48 images instead of 84x84,
-fast rendering, batch 32, 256-unit hidden layers instead of 1024, 500 random steps instead of 1000. The
-MIB model itself (encoders, stochastic bottleneck, InfoNCE with the bilinear score) is the paper's.
+6000 agent steps (12K environment steps, against the paper's 500K), 48x48 images instead of 84x84,
+fast rendering, batch 64, 256-unit hidden layers instead of 1024, 500 random steps instead of 1000, and
+bf16 mixed precision (:mod:`sb3_mib.precision`; ``--precision fp32`` for the paper's). The MIB model itself
+(encoders, stochastic bottleneck, InfoNCE with the bilinear score) is the paper's. At this budget batch 64
+learns where batch 32 does not yet: three seeds of each, evaluated on 5 episodes, ended at 70.3 +- 14.6
+against 45.6 +- 8.5 (a random policy: 33.3).
 """
 
 from __future__ import annotations
@@ -30,7 +33,13 @@ POLICY_KWARGS = (
 
 
 def commands(
-    env_id: str, n_timesteps: int, folder: Path, seeds: Sequence[int], eval_episodes: int, env_kwargs: Sequence[str] = ()
+    env_id: str,
+    n_timesteps: int,
+    folder: Path,
+    seeds: Sequence[int],
+    eval_episodes: int,
+    env_kwargs: Sequence[str] = (),
+    precision: str = "bf16",
 ) -> list[list[str]]:
     """The module invocations the quickstart runs: one training per seed, the evaluation, the plot.
 
@@ -40,13 +49,15 @@ def commands(
     :param seeds: training seeds (two or more give the plot a confidence band).
     :param eval_episodes: episodes per condition in the evaluation.
     :param env_kwargs: extra ``key:value`` env options (rl-zoo3 syntax), after the quickstart's own.
+    :param precision: ``"bf16"`` or ``"fp32"`` (see :mod:`sb3_mib.precision`).
     :return: ``[module, *args]`` lists.
     """
     train = [
         "sb3_mib.train", "--algo", "mib_sac", "--env", env_id, "-n", str(n_timesteps), "--progress",
         "-f", str(folder), "--eval-freq", str(max(n_timesteps // 4, 1)), "--eval-episodes", "2",
         "--env-kwargs", "image_size:48", "render_quality:'fast'", *env_kwargs,
-        "-params", "batch_size:32", "learning_starts:500", "buffer_size:10000", f"policy_kwargs:{POLICY_KWARGS}",
+        "-params", "batch_size:64", "learning_starts:500", "buffer_size:10000", f"policy_kwargs:{POLICY_KWARGS}",
+        f"precision:{precision!r}",
     ]  # fmt: skip
     runs = [[*train, "--seed", str(seed)] for seed in seeds]
     evaluate = [
@@ -67,17 +78,18 @@ def main(argv: Sequence[str] | None = None) -> None:
     """
     parser = argparse.ArgumentParser(prog="python -m sb3_mib.quickstart", description=__doc__.split("\n\n")[0])
     parser.add_argument("--env", default="sb3_mib/HurdleWalkerWalk-v0", help="task id")
-    parser.add_argument("-n", "--n-timesteps", type=int, default=2000, help="training budget in AGENT steps (2000)")
+    parser.add_argument("-n", "--n-timesteps", type=int, default=6000, help="training budget in AGENT steps (6000)")
     parser.add_argument("--seeds", type=int, nargs="+", default=[0], help="training seeds (two or more: a CI band)")
-    parser.add_argument("--eval-episodes", type=int, default=3, help="evaluation episodes per condition (3)")
+    parser.add_argument("--eval-episodes", type=int, default=5, help="evaluation episodes per condition (5)")
     parser.add_argument("-f", "--folder", type=Path, default=Path("quickstart"), help="output folder (quickstart/)")
     parser.add_argument("--env-kwargs", nargs="+", default=[], help="more env options, rl-zoo3 syntax (image_size:64)")
+    parser.add_argument("--precision", choices=["bf16", "fp32"], default="bf16", help="training precision (bf16)")
     args = parser.parse_args(argv)
 
     from sb3_mib import evaluate, plots, train
 
     entry_points = {"sb3_mib.train": train.main, "sb3_mib.evaluate": evaluate.main, "sb3_mib.plots": plots.main}
-    steps = commands(args.env, args.n_timesteps, args.folder, args.seeds, args.eval_episodes, args.env_kwargs)
+    steps = commands(args.env, args.n_timesteps, args.folder, args.seeds, args.eval_episodes, args.env_kwargs, args.precision)
     for module, *module_args in steps:
         print(f"\n$ python -m {module} {shlex.join(module_args)}\n", flush=True)
         start = time.perf_counter()

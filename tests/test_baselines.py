@@ -294,7 +294,10 @@ def test_mummi_loss_is_the_kl_with_free_nats_plus_the_weighted_infonce_terms():
 
 def test_registry_names_reach_the_right_switches():
     assert set(CONTENDERS) >= {"mib", "mib_non_kl", "mib_non_loss", "mib_non_img", "mib_non_prop", "vanilla_sac", "drq_sac"}
-    models = {name: make_tiny(name) for name in CONTENDERS}
+    models = {name: make_tiny(name) for name in CONTENDERS if not CONTENDERS[name].env_kwargs}  # the tiny env's keys
+    four = CONTENDERS["mib_four_sensors"]
+    assert four.env_kwargs["sensors"] == ("image", "depth", "proprio", "touch") and four.algorithm is SAC
+    assert four.kwargs["policy_kwargs"] == {"image_keys": ("image", "depth"), "vector_keys": ("proprio", "touch")}
     for name in ("mib", "mib_non_kl", "mib_non_loss", "mib_non_img", "mib_non_prop"):
         assert type(models[name]) is SAC and models[name].is_mib, name
     assert (models["mib"].kl_coef, models["mib"].mib_loss) == (1e-4, True)

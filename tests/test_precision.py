@@ -95,7 +95,7 @@ def compare_one_minibatch(name: str, tf32: bool = False, **overrides) -> None:
         assert cosine > GRADIENT_COSINE, (role, cosine)
 
 
-@pytest.mark.parametrize("name", sorted(CONTENDERS))
+@pytest.mark.parametrize("name", sorted(name for name, contender in CONTENDERS.items() if not contender.env_kwargs))
 def test_bf16_losses_and_gradients_match_fp32_on_one_minibatch(name):
     compare_one_minibatch(name)
 

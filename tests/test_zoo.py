@@ -244,6 +244,9 @@ def test_quickstart_pipeline_at_a_tiny_scale(tmp_path: Path, capsys: pytest.Capt
     out = capsys.readouterr().out
     assert "$ python -m sb3_mib.train --algo mib_sac" in out and "| mib_sac | 1 |" in out
     assert (folder / "mib_sac" / f"{ENV_DIR}_1" / f"{ENV_DIR}.zip").is_file()
+    from sb3_mib import SAC
+
+    assert SAC.load(folder / "mib_sac" / f"{ENV_DIR}_1" / f"{ENV_DIR}.zip").precision == "bf16"  # through -params
     assert (folder / "evaluation" / "evaluation.md").is_file()
     assert (folder / "learning_curve.png").read_bytes()[:4] == b"\x89PNG"
     # The curve's reference line: a random policy on the run's own env options (32x32, 10-step episodes).
@@ -251,3 +254,23 @@ def test_quickstart_pipeline_at_a_tiny_scale(tmp_path: Path, capsys: pytest.Capt
 
     expected = np.mean(random_policy_returns(ENV_ID, {"image_size": 32, "render_quality": "fast", "max_episode_steps": 10}, 1))
     assert f"random policy: mean return {expected:.1f} over 1 episodes" in out
+
+
+def test_zoo_trains_mib_on_four_sensors(tmp_path: Path):
+    """``--env-kwargs sensors:...`` gives the task its four sensors, and the policy's keys name them (issue 19)."""
+    import sb3_mib
+
+    logs = tmp_path / "logs"
+    four_sensor_policy = TINY_POLICY[:-1] + ", image_keys=('image', 'depth'), vector_keys=('proprio', 'touch'))"
+    args = [
+        "--algo", "mib_sac", "--env", ENV_ID, "-n", "70", "--seed", "0", "-f", str(logs), "--eval-freq", "35",
+        "--eval-episodes", "1", "--num-threads", "1",
+        "--env-kwargs", *ENV_KWARGS, "sensors:('image', 'proprio', 'touch', 'depth')",
+        "-params", *TINY_PARAMS, f"policy_kwargs:{four_sensor_policy}", "initial_burst:False",
+    ]  # fmt: skip
+    result = run_python("-c", HOOKED, "rl_zoo3.train", *args)
+    assert result.returncode == 0, result.stderr[-3000:]
+    model = sb3_mib.SAC.load(logs / "mib_sac" / f"{ENV_DIR}_1" / f"{ENV_DIR}.zip", buffer_size=1)
+    assert set(model.observation_space.spaces) == {"image", "depth", "proprio", "touch"}
+    assert set(model.policy.encoder.encoders) == {"image", "depth", "proprio", "touch"}
+    assert model._n_updates == 70 - 50

@@ -6,11 +6,13 @@ A grid script builds any of them the same way::
     model = make("drq_sac", env, batch_size=128, seed=0)   # or "mib_non_kl", "vanilla_sac", ...
 
 Names: ``mib``, ``mib_non_kl``, ``mib_non_loss``, ``mib_non_img``, ``mib_non_prop`` (sb3_mib.SAC),
-``vanilla_sac``, ``vanilla_sac_shift``, ``drq_sac``, ``db_sac``, ``mummi_sac`` (sb3_mib.baselines).
+``vanilla_sac``, ``vanilla_sac_shift``, ``drq_sac``, ``db_sac``, ``mummi_sac`` (sb3_mib.baselines), and beyond the
+paper ``mib_four_sensors``: MIB on colour and depth images, proprioception and touch (the tasks' ``sensors=``).
 
 ``CONTENDERS[name]`` holds the algorithm class, the constructor arguments that make it that contender, the
-paper's label and the rl-zoo3 algorithm that trains and loads it (the ablations are ``mib_sac`` runs with one
-switch changed, e.g. ``-params kl_coef:0.0``).
+paper's label, the rl-zoo3 algorithm that trains and loads it (the ablations are ``mib_sac`` runs with one
+switch changed, e.g. ``-params kl_coef:0.0``) and the env options it needs (``env_kwargs``; only
+``mib_four_sensors`` has any).
 """
 
 from __future__ import annotations
@@ -27,6 +29,9 @@ from sb3_mib.baselines.mummi_sac import MuMMISAC
 from sb3_mib.baselines.vanilla_sac import VanillaSAC
 from sb3_mib.mib.sac import SAC
 
+FOUR_SENSOR_IMAGES = ("image", "depth")
+FOUR_SENSOR_VECTORS = ("proprio", "touch")
+
 
 class Contender(NamedTuple):
     """One method of the comparison."""
@@ -39,6 +44,9 @@ class Contender(NamedTuple):
     """The name in the paper's tables."""
     zoo_algo: str
     """The rl-zoo3 ``--algo`` that trains and loads it."""
+    env_kwargs: dict[str, Any] = {}
+    """Env options the contender needs beyond the task's defaults (``mib_four_sensors``: the four sensors), merged
+    into a grid's by ``benchmarks/learning.py``; with rl-zoo3, pass them as ``--env-kwargs``."""
 
 
 CONTENDERS: dict[str, Contender] = {
@@ -47,6 +55,14 @@ CONTENDERS: dict[str, Contender] = {
     "mib_non_loss": Contender(SAC, {"policy": "MIBPolicy", "mib_loss": False}, "Non-Loss", "mib_sac"),
     "mib_non_img": Contender(SAC, {"policy": "MIBPolicy", "policy_kwargs": {"image_keys": ()}}, "Non-Img", "mib_sac"),
     "mib_non_prop": Contender(SAC, {"policy": "MIBPolicy", "policy_kwargs": {"vector_keys": ()}}, "Non-Prop", "mib_sac"),
+    # The paper's future work (issue 19): MIB on colour and depth images, proprioception and the feet's touch.
+    "mib_four_sensors": Contender(
+        SAC,
+        {"policy": "MIBPolicy", "policy_kwargs": {"image_keys": FOUR_SENSOR_IMAGES, "vector_keys": FOUR_SENSOR_VECTORS}},
+        "MIB (4 sensors)",
+        "mib_sac",
+        {"sensors": (*FOUR_SENSOR_IMAGES, *FOUR_SENSOR_VECTORS)},
+    ),
     "vanilla_sac": Contender(VanillaSAC, {"policy": "ConcatPolicy"}, "Vanilla SAC", "vanilla_sac"),
     # The other reading of the paper's Vanilla SAC: the same, with MIB's random shift (see vanilla_sac.py).
     "vanilla_sac_shift": Contender(

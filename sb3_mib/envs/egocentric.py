@@ -3,15 +3,19 @@
 :class:`EgocentricEnv` subclasses Shimmy's ``DmControlCompatibilityV0`` (which converts the dm_env's
 specs, seeding, third-person ``render()`` and ``close()``) and adds only what Shimmy does not do: the
 action repeat with summed rewards, one egocentric render per agent step, the image frame stack, the
-proprioception vector and the optional natural-video background. :func:`make_env` is the entry point
-of the registered ids (``sb3_mib/HurdleWalkerWalk-v0``, ...); its keyword arguments are the options
-users pass to ``gym.make``.
+proprioception vector, the optional touch and depth sensors and the optional natural-video
+background. :func:`make_env` is the entry point of the registered ids (``sb3_mib/HurdleWalkerWalk-v0``,
+...); its keyword arguments are the options users pass to ``gym.make``.
 
 Observation (the contract the replay buffer and the policies rely on)::
 
     {"image":   uint8 (3 * frame_stack, image_size, image_size), channel-first, oldest frame first
                 (the newest frame is the last 3 channels); at reset every slot holds the first frame,
      "proprio": float32 (d,)}   d = 20 (walker), 15 (cheetah), 31 (ant), see ``TASKS``.
+
+That is the default, ``sensors=("image", "proprio")``. ``sensors=("image", "proprio", "touch", "depth")`` adds
+``"touch"``: float32 (n_feet,) and ``"depth"``: uint8 (frame_stack, image_size, image_size), stacked like the image
+(one channel per frame, oldest first); ``sb3_mib.envs.sensors`` says what they measure and how they are encoded.
 
 Episodes end with ``truncated=True`` when the dm_env's time limit is reached (1000 control steps,
 Ant 999; the last agent step may repeat its action fewer times) and ``terminated=True`` only when the
@@ -21,12 +25,13 @@ dm_env reports discount 0 (never, in these tasks).
 from __future__ import annotations
 
 import math
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Any
 
 from sb3_mib.envs.rendering import (
     RENDER_QUALITIES,
+    ColourDepthReader,
     apply_render_quality,
     disable_multisampling,
     ensure_gl_backend,
@@ -41,6 +46,7 @@ from dm_control.mujoco import engine  # noqa: E402
 from shimmy.dm_control_compatibility import DmControlCompatibilityV0  # noqa: E402
 
 from sb3_mib.envs.perturbations import ProprioNoise, background_mask  # noqa: E402
+from sb3_mib.envs.sensors import DEFAULT_SENSORS, VECTOR_SENSORS, check_sensors, depth_to_uint8, touch_observation  # noqa: E402
 from sb3_mib.envs.videos import composite, make_video_source  # noqa: E402
 
 MIN_IMAGE_SIZE = 16
@@ -51,7 +57,8 @@ class TaskSpec:
     """How to build one task.
 
     :param domain: ``"walker"``, ``"cheetah"`` or ``"ant"``.
-    :param builder: returns the dm_env, given ``hurdles``.
+    :param builder: returns the dm_env, given ``hurdles`` and ``touch`` (whether the model needs the feet's touch
+        sensors; the Ant has them anyway).
     :param hurdles: whether the task has hurdles by default.
     :param action_repeat: the paper's action repeat (SPEC section 1).
     :param control_steps: control steps per episode (the dm_env's time limit).
@@ -60,10 +67,11 @@ class TaskSpec:
     :param camera: name of the egocentric camera.
     :param third_person_camera: camera used by ``render()`` (videos).
     :param floor_geoms: returns the geom ids of the floor (background for video compositing), given the dm_env.
+    :param touch_sensors: names of the feet's touch sensors, in the order of ``obs["touch"]``.
     """
 
     domain: str
-    builder: Callable[[bool], Any]
+    builder: Callable[[bool, bool], Any]
     hurdles: bool
     action_repeat: int
     control_steps: int
@@ -72,24 +80,25 @@ class TaskSpec:
     camera: str
     third_person_camera: str
     floor_geoms: Callable[[Any], list[int]]
+    touch_sensors: tuple[str, ...]
 
 
-def _walker(move_speed: float) -> Callable[[bool], Any]:
-    def build(hurdles: bool) -> Any:
+def _walker(move_speed: float) -> Callable[[bool, bool], Any]:
+    def build(hurdles: bool, touch: bool = False) -> Any:
         from sb3_mib.envs.hurdles import make_walker
 
-        return make_walker(move_speed, hurdles=hurdles)
+        return make_walker(move_speed, hurdles=hurdles, touch=touch)
 
     return build
 
 
-def _cheetah(hurdles: bool) -> Any:
+def _cheetah(hurdles: bool, touch: bool = False) -> Any:
     from sb3_mib.envs.hurdles import make_cheetah
 
-    return make_cheetah(hurdles=hurdles)
+    return make_cheetah(hurdles=hurdles, touch=touch)
 
 
-def _ant(hurdles: bool) -> Any:
+def _ant(hurdles: bool, touch: bool = False) -> Any:
     from sb3_mib.envs.ant import make_ant
 
     return make_ant()
@@ -101,6 +110,12 @@ _ANT_PROPRIO = tuple(
     (f"walker/{name}", slice(None))
     for name in ("joints_pos", "joints_vel", "sensors_gyro", "sensors_velocimeter", "sensors_touch")
 )
+# The sites and sensors that sb3_mib.envs.hurdles adds with touch=True (hurdles.touch_sensor_names, without the import).
+_WALKER_TOUCH = ("right_foot_touch", "left_foot_touch")
+_CHEETAH_TOUCH = ("bfoot_touch", "ffoot_touch")
+# dm_control's Ant has 9 touch sensors (all in its proprio's sensors_touch): the torso's, one per leg segment
+# (*_leg_touch) and one per foot (*_ankle_touch, on the *_foot bodies); the feet's are these four.
+_ANT_TOUCH = tuple(f"walker/{leg}_ankle_touch" for leg in ("front_left", "front_right", "back_right", "back_left"))
 
 
 def _named_geoms(*names: str) -> Callable[[Any], list[int]]:
@@ -113,12 +128,34 @@ def _ant_floor(dm_env: Any) -> list[int]:
 
 def _walker_spec(move_speed: float, hurdles: bool) -> TaskSpec:
     return TaskSpec(
-        "walker", _walker(move_speed), hurdles, 2, 1000, _WALKER_PROPRIO, 20, "egocentric", "side", _named_geoms("floor")
+        "walker",
+        _walker(move_speed),
+        hurdles,
+        2,
+        1000,
+        _WALKER_PROPRIO,
+        20,
+        "egocentric",
+        "side",
+        _named_geoms("floor"),
+        _WALKER_TOUCH,
     )
 
 
 def _cheetah_spec(hurdles: bool) -> TaskSpec:
-    return TaskSpec("cheetah", _cheetah, hurdles, 4, 1000, _CHEETAH_PROPRIO, 15, "egocentric", "side", _named_geoms("ground"))
+    return TaskSpec(
+        "cheetah",
+        _cheetah,
+        hurdles,
+        4,
+        1000,
+        _CHEETAH_PROPRIO,
+        15,
+        "egocentric",
+        "side",
+        _named_geoms("ground"),
+        _CHEETAH_TOUCH,
+    )
 
 
 # Task name (as in the registered kwargs) -> how to build it.
@@ -140,6 +177,7 @@ TASKS: dict[str, TaskSpec] = {
         "walker/egocentric",
         "walker/sideon",
         _ant_floor,
+        _ANT_TOUCH,
     ),
 }
 
@@ -149,15 +187,17 @@ class EgocentricEnv(DmControlCompatibilityV0):
 
     Use :func:`make_env` (or ``gym.make("sb3_mib/<Task>-v0", ...)``), which validates the options.
 
-    :param dm_env: the dm_control environment (``control.Environment`` or ``composer.Environment``).
+    :param dm_env: the dm_control environment (``control.Environment`` or ``composer.Environment``); with the
+        ``"touch"`` sensor its model must have ``spec.touch_sensors``.
     :param spec: the task's :class:`TaskSpec`.
     :param image_size: height and width of the egocentric image, in pixels.
-    :param frame_stack: number of consecutive images stacked along the channel axis.
+    :param frame_stack: number of consecutive images (and depth maps) stacked along the channel axis.
     :param action_repeat: control steps per agent step; rewards are summed over them.
     :param render_quality: ``"paper"`` or ``"fast"`` (see ``sb3_mib.envs.rendering``).
     :param video_source: an object with ``reset(rng)`` and ``next_frame(height, width)`` whose frames
-        replace the sky and floor pixels, or None.
+        replace the sky and floor pixels of the colour image (never the depth), or None.
     :param render_mode: None or ``"rgb_array"`` (a 240x320 third-person view for videos).
+    :param sensors: the observation's keys, from ``sb3_mib.envs.sensors.SENSORS`` (validated by :func:`make_env`).
     """
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": 20}
@@ -172,6 +212,7 @@ class EgocentricEnv(DmControlCompatibilityV0):
         render_quality: str = "paper",
         video_source: Any = None,
         render_mode: str | None = None,
+        sensors: Sequence[str] = DEFAULT_SENSORS,
     ):
         # An instance dict first: Shimmy's __init__ writes render_fps into self.metadata (else the class dict).
         self.metadata = dict(self.metadata)
@@ -190,35 +231,51 @@ class EgocentricEnv(DmControlCompatibilityV0):
         self.action_repeat = action_repeat
         self.render_quality = render_quality
         self.video_source = video_source
+        self.sensors = tuple(sensors)
         self.control_dt = float(dm_env.control_timestep())
         # Agent steps per episode (the last one may repeat fewer times).
         self.max_agent_steps = math.ceil(spec.control_steps / action_repeat)
         self.metadata["render_fps"] = round(1.0 / (self.control_dt * action_repeat))
 
         image_shape = (3 * frame_stack, image_size, image_size)
-        self.observation_space = gym.spaces.Dict(
-            {
-                "image": gym.spaces.Box(0, 255, image_shape, np.uint8),
-                "proprio": gym.spaces.Box(-np.inf, np.inf, (spec.proprio_dim,), np.float32),
-            }
-        )
+        depth_shape = (frame_stack, image_size, image_size)
+        observation_spaces: dict[str, gym.spaces.Space] = {
+            "image": gym.spaces.Box(0, 255, image_shape, np.uint8),
+            "depth": gym.spaces.Box(0, 255, depth_shape, np.uint8),
+            "proprio": gym.spaces.Box(-np.inf, np.inf, (spec.proprio_dim,), np.float32),
+            # Unbounded, like proprio, so that a white-noise wrapper keeps the space: clean readings are >= 0.
+            "touch": gym.spaces.Box(-np.inf, np.inf, (len(spec.touch_sensors),), np.float32),
+        }
+        self.observation_space = gym.spaces.Dict({key: observation_spaces[key] for key in self.sensors})
         # float32 rather than the dm_env spec's float64: what SB3's policies produce.
         act = dm_env.action_spec()
         low, high = np.broadcast_to(act.minimum, act.shape), np.broadcast_to(act.maximum, act.shape)
         self.action_space = gym.spaces.Box(low.astype(np.float32), high.astype(np.float32), dtype=np.float32)
 
         physics = self.physics
-        # Both must be set before the physics' GL context exists, i.e. before the first Camera.
-        vis = physics.model.vis.global_
-        vis.offwidth, vis.offheight = max(vis.offwidth, image_size), max(vis.offheight, image_size)
-        if render_quality == "fast":
-            disable_multisampling(physics)
-        self.camera = engine.Camera(physics, height=image_size, width=image_size, camera_id=spec.camera)
-        warn_if_software_renderer(physics)  # the Camera made the GL context
-        apply_render_quality(self.camera, render_quality)
+        self.camera: Any = None
+        self._depth_reader: ColourDepthReader | None = None
+        if "image" in self.sensors or "depth" in self.sensors:
+            # Both must be set before the physics' GL context exists, i.e. before the first Camera.
+            vis = physics.model.vis.global_
+            vis.offwidth, vis.offheight = max(vis.offwidth, image_size), max(vis.offheight, image_size)
+            if render_quality == "fast":
+                disable_multisampling(physics)
+            self.camera = engine.Camera(physics, height=image_size, width=image_size, camera_id=spec.camera)
+            warn_if_software_renderer(physics)  # the Camera made the GL context
+            apply_render_quality(self.camera, render_quality)
+            if "depth" in self.sensors:
+                # Colour and depth from one draw of the scene (rendering.ColourDepthReader).
+                self._depth_reader = ColourDepthReader(physics, self.camera, colour="image" in self.sensors)
         self.floor_geom_ids = np.asarray(spec.floor_geoms(dm_env), dtype=np.int64)
+        self._touch_addresses = np.zeros(0, dtype=np.int64)
+        if "touch" in self.sensors:
+            model = physics.model
+            ids = [model.name2id(name, "sensor") for name in spec.touch_sensors]
+            self._touch_addresses = np.asarray(model.sensor_adr[ids], dtype=np.int64)
 
         self._stack: np.ndarray = np.zeros(image_shape, dtype=np.uint8)
+        self._depth_stack: np.ndarray = np.zeros(depth_shape, dtype=np.uint8)
         self._bg_rng = np.random.default_rng()
         self.last_background_mask: np.ndarray | None = None
 
@@ -227,30 +284,65 @@ class EgocentricEnv(DmControlCompatibilityV0):
         """The dm_control ``Physics`` of the task."""
         return self._env.physics
 
-    def render_egocentric(self, segmentation: bool = False) -> np.ndarray:
+    def render_egocentric(self, segmentation: bool = False, depth: bool = False) -> np.ndarray:
         """Render the egocentric camera now, without any background replacement.
 
         :param segmentation: return dm_control's (H, W, 2) int32 (object id, object type) instead of RGB.
-        :return: a fresh (H, W, 3) uint8 image, or the segmentation.
+        :param depth: return the (H, W) uint8 depth frame, as ``obs["depth"]`` holds it (needs the ``"depth"``
+            sensor), instead of RGB.
+        :return: a fresh (H, W, 3) uint8 image, the segmentation or the depth frame.
         """
+        if self.camera is None:
+            raise RuntimeError(f"this env renders no egocentric camera: its sensors {self.sensors} have no image or depth")
+        if depth:
+            if self._depth_reader is None:
+                raise RuntimeError("render_egocentric(depth=True) needs the 'depth' sensor (make_env(..., sensors=...))")
+            return depth_to_uint8(self._depth_reader.render()[1])
         return np.array(self.camera.render(segmentation=segmentation))
+
+    def _with_background(self, rgb: np.ndarray) -> np.ndarray:
+        """The colour image with its sky and floor replaced by the video's next frame (when configured)."""
+        if self.video_source is None:
+            return rgb
+        rgb = rgb.copy()  # the segmentation render below reuses the camera's buffer
+        mask = background_mask(self.camera.render(segmentation=True), self.floor_geom_ids)
+        self.last_background_mask = mask
+        return composite(rgb, mask, self.video_source.next_frame(self.image_size, self.image_size))
 
     def _frame(self) -> np.ndarray:
         """The current egocentric image, channel-first (3, H, W), background replaced if configured."""
         rgb = self.camera.render()  # a view of the camera's buffer, valid until the next render
-        if self.video_source is not None:
-            rgb = rgb.copy()  # the segmentation render below reuses the camera's buffer
-            mask = background_mask(self.camera.render(segmentation=True), self.floor_geom_ids)
-            rgb = composite(rgb, mask, self.video_source.next_frame(self.image_size, self.image_size))
-            self.last_background_mask = mask
-        return rgb.transpose(2, 0, 1)
+        return self._with_background(rgb).transpose(2, 0, 1)
+
+    def _render_frames(self) -> tuple[np.ndarray | None, np.ndarray | None]:
+        """The current colour frame (3, H, W) and depth frame (H, W) uint8, each None when not a sensor."""
+        if self._depth_reader is None:
+            return (self._frame() if self.camera is not None else None), None
+        rgb, metres = self._depth_reader.render()  # one draw; depth is the geometry, whatever the background
+        depth = depth_to_uint8(metres)
+        return (None if rgb is None else self._with_background(rgb).transpose(2, 0, 1)), depth
 
     def _proprio(self, observation: dict[str, Any]) -> np.ndarray:
         parts = [np.asarray(observation[key], dtype=np.float32).reshape(-1)[sl] for key, sl in self.task_spec.proprio]
         return np.concatenate(parts)
 
+    def touch_forces(self) -> np.ndarray:
+        """The feet's touch sensors now: float64 (n_feet,) normal contact forces in newtons (``obs["touch"]`` is
+        their ``log1p``), in the order of ``task_spec.touch_sensors``. Needs the ``"touch"`` sensor."""
+        return self.physics.data.sensordata[self._touch_addresses]
+
     def _obs(self, observation: dict[str, Any]) -> dict[str, np.ndarray]:
-        return {"image": self._stack.copy(), "proprio": self._proprio(observation)}
+        obs = {}
+        for key in self.sensors:
+            if key == "image":
+                obs[key] = self._stack.copy()
+            elif key == "depth":
+                obs[key] = self._depth_stack.copy()
+            elif key == "proprio":
+                obs[key] = self._proprio(observation)
+            else:
+                obs[key] = touch_observation(self.touch_forces())
+        return obs
 
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None) -> tuple[dict[str, np.ndarray], dict]:
         """Start an episode (new hurdle layout, new background video); ``seed`` fixes all of it.
@@ -266,8 +358,11 @@ class EgocentricEnv(DmControlCompatibilityV0):
         timestep = self._env.reset()
         if self.video_source is not None:
             self.video_source.reset(self._bg_rng)
-        frame = self._frame()
-        self._stack[:] = np.tile(frame, (self.frame_stack, 1, 1))
+        frame, depth = self._render_frames()
+        if frame is not None:
+            self._stack[:] = np.tile(frame, (self.frame_stack, 1, 1))
+        if depth is not None:
+            self._depth_stack[:] = depth
         return self._obs(timestep.observation), {}
 
     def step(self, action: np.ndarray) -> tuple[dict[str, np.ndarray], float, bool, bool, dict]:
@@ -283,9 +378,14 @@ class EgocentricEnv(DmControlCompatibilityV0):
             reward += timestep.reward or 0.0
             if timestep.last():
                 break
-        # Shift the stack one frame towards the front (oldest first), newest frame into the last slot.
-        self._stack[:-3] = self._stack[3:]
-        self._stack[-3:] = self._frame()
+        # Shift the stacks one frame towards the front (oldest first), newest frame into the last slot.
+        frame, depth = self._render_frames()
+        if frame is not None:
+            self._stack[:-3] = self._stack[3:]
+            self._stack[-3:] = frame
+        if depth is not None:
+            self._depth_stack[:-1] = self._depth_stack[1:]
+            self._depth_stack[-1] = depth
         terminated = truncated = False
         if timestep.last():
             terminated = bool(timestep.discount == 0)
@@ -311,6 +411,8 @@ def make_env(
     render_quality: str = "paper",
     hurdles: bool | None = None,
     render_mode: str | None = None,
+    sensors: Sequence[str] = DEFAULT_SENSORS,
+    noise_keys: Sequence[str] | None = None,
 ) -> gym.Env:
     """Build one task (the entry point of the registered ids; these are the ``gym.make`` options).
 
@@ -318,8 +420,9 @@ def make_env(
     :param image_size: height and width of the egocentric image (>= 16; 84 in the paper).
     :param frame_stack: images stacked along the channel axis (3 in the paper).
     :param action_repeat: control steps per agent step; None for the paper's (walker 2, cheetah 4, ant 2).
-    :param proprio_noise_std: standard deviation of Gaussian white noise added to ``obs["proprio"]``
-        (a :class:`~sb3_mib.envs.perturbations.ProprioNoise` wrapper); 0 for none.
+    :param proprio_noise_std: standard deviation of Gaussian white noise added to the vector sensors named by
+        ``noise_keys`` (a :class:`~sb3_mib.envs.perturbations.ProprioNoise` wrapper), in their own units (for
+        ``touch``, units of ``log1p(N)``); 0 for none.
     :param proprio_noise_seed: seed of the noise until ``reset(seed=...)`` reseeds it.
     :param background: natural-video background for the sky and floor pixels: None, a folder of
         videos, ``"noise"`` or a video source (see ``sb3_mib.envs.videos.make_video_source``).
@@ -328,6 +431,11 @@ def make_env(
         skybox or multisampling; several times faster on CPU).
     :param hurdles: override whether the walker/cheetah model has hurdles (None: the task's default).
     :param render_mode: None or ``"rgb_array"`` (third-person view for videos).
+    :param sensors: the observation's keys: a non-empty subset of ``("image", "depth", "proprio", "touch")``;
+        the paper's ``("image", "proprio")`` by default (``sb3_mib.envs.sensors`` describes each). A background
+        replaces colour pixels only, so without ``"image"`` it changes nothing.
+    :param noise_keys: the vector sensors that get the white noise; None: every vector sensor of ``sensors``
+        (``proprio`` and ``touch``), so that the robustness tests' white-noise condition covers touch too.
     :return: the env (wrapped in ``ProprioNoise`` when ``proprio_noise_std > 0``).
     """
     if task not in TASKS:
@@ -352,21 +460,30 @@ def make_env(
         raise ValueError(f"hurdles must be True, False or None, got {hurdles!r}")
     if hurdles and spec.domain == "ant":
         raise ValueError("the Ant corridor has no hurdles; pass hurdles=None or False")
+    sensors = check_sensors(sensors)
+    vector_sensors = tuple(key for key in VECTOR_SENSORS if key in sensors)
+    if noise_keys is None:
+        noise_keys = vector_sensors
+    elif isinstance(noise_keys, str) or any(key not in vector_sensors for key in noise_keys):
+        raise ValueError(f"noise_keys must name vector sensors of this env, {vector_sensors}, got {noise_keys!r}")
+    if proprio_noise_std > 0 and not noise_keys:
+        raise ValueError(f"proprio_noise_std > 0 needs a vector sensor ({VECTOR_SENSORS}) to add noise to; sensors={sensors}")
 
     video_source = None
     if background is not None:
         video_source = make_video_source(background, split=background_split)
 
     env: gym.Env = EgocentricEnv(
-        spec.builder(hurdles),
+        spec.builder(hurdles, "touch" in sensors),
         spec,
         image_size=image_size,
         frame_stack=frame_stack,
         action_repeat=action_repeat,
         render_quality=render_quality,
-        video_source=video_source,
+        video_source=video_source if "image" in sensors else None,
         render_mode=render_mode,
+        sensors=sensors,
     )
     if proprio_noise_std > 0:
-        env = ProprioNoise(env, proprio_noise_std, seed=proprio_noise_seed)
+        env = ProprioNoise(env, proprio_noise_std, seed=proprio_noise_seed, keys=tuple(noise_keys))
     return env

@@ -11,6 +11,12 @@ t ~ U(0, 1) (MuJoCo draws the material's checker texture multiplied by the geom'
 A new layout is drawn at every episode start from the task's ``RandomState`` (which Shimmy reseeds on
 ``reset(seed=...)``) and written into ``physics.model`` (no recompilation). The rewards are the unchanged
 DMC rewards.
+
+With ``touch=True`` (the ``"touch"`` sensor, issue 19) each foot also gets a MuJoCo touch sensor: a site
+``<foot>_touch`` on the foot's body, the foot's capsule grown by ``TOUCH_SITE_MARGIN`` in radius (the sensor's zone),
+in site group 4 and transparent (never drawn), and a ``<touch>`` sensor of the same name, appended after
+dm_control's own sensors. Sites and touch sensors have no mass and take no part in collisions, so the dynamics are
+dm_control's either way; without ``touch`` the model is exactly as before.
 """
 
 from __future__ import annotations
@@ -43,16 +49,51 @@ _CAMERAS = {
     "cheetah": {"pos": "0.6 0 0.1", "euler": "0 300 -90", "fovy": "70"},
 }
 FLOOR_GEOM = {"walker": "floor", "cheetah": "ground"}
+# The feet whose contacts the touch sensors measure (their geom and body share the name in dm_control's XML).
+FOOT_GEOMS = {"walker": ("right_foot", "left_foot"), "cheetah": ("bfoot", "ffoot")}
+# How much larger in radius than its foot capsule a touch sensor's zone is (m). MuJoCo counts a contact of the
+# site's body when the ray from the contact point along its normal meets the zone, so a slightly larger zone
+# catches every contact of the foot and none of the shin's (another body).
+TOUCH_SITE_MARGIN = 0.01
+TOUCH_SITE_GROUP = 4  # MuJoCo draws site groups 0-2 by default: the egocentric image is unchanged
 
 WALKER_TIME_LIMIT = 25.0  # s = 1000 control steps of 0.025 s
 CHEETAH_TIME_LIMIT = 10.0  # s = 1000 control steps of 0.01 s
 
 
-def build_model_xml(domain: str, hurdles: bool) -> tuple[str, dict[str, Any]]:
+def touch_sensor_names(domain: str) -> tuple[str, ...]:
+    """Names of the feet's touch sensors (and their sites) that ``build_model_xml(..., touch=True)`` adds.
+
+    :param domain: ``"walker"`` or ``"cheetah"``.
+    """
+    return tuple(f"{foot}_touch" for foot in FOOT_GEOMS[domain])
+
+
+def _add_touch_sensors(root: ET.Element, domain: str) -> None:
+    """Add a touch site on every foot body and a touch sensor reading it (see the module docstring)."""
+    sensor = root.find("sensor")
+    if sensor is None:
+        sensor = ET.SubElement(root, "sensor")
+    for foot, name in zip(FOOT_GEOMS[domain], touch_sensor_names(domain), strict=True):
+        body = next((b for b in root.iter("body") if b.find(f"geom[@name='{foot}']") is not None), None)
+        assert body is not None, f"dm_control's {domain}.xml has no foot geom {foot!r}"
+        geom = body.find(f"geom[@name='{foot}']")
+        assert geom is not None and geom.get("type", "capsule") == "capsule", f"{foot} is not a capsule"
+        radius, half_length = (float(v) for v in geom.get("size", "").split())
+        site = {"name": name, "type": "capsule", "size": f"{radius + TOUCH_SITE_MARGIN:g} {half_length:g}"}
+        # The capsule's placement, as the geom has it (position and one of MuJoCo's orientation attributes).
+        site.update({key: geom.get(key, "") for key in ("pos", "euler", "zaxis", "quat", "axisangle") if geom.get(key)})
+        site.update({"group": str(TOUCH_SITE_GROUP), "rgba": "0 0 0 0"})
+        ET.SubElement(body, "site", site)
+        ET.SubElement(sensor, "touch", {"name": name, "site": name})
+
+
+def build_model_xml(domain: str, hurdles: bool, touch: bool = False) -> tuple[str, dict[str, Any]]:
     """Return dm_control's ``domain`` XML with the egocentric camera (and hurdles) added, and its assets.
 
     :param domain: ``"walker"`` or ``"cheetah"``.
     :param hurdles: add the 100 hurdles (placed for real at every episode start).
+    :param touch: add a touch site and sensor on each foot (``touch_sensor_names(domain)``).
     :return: the XML string and the assets dict that ``Physics.from_xml_string`` takes.
     """
     module = {"walker": walker, "cheetah": cheetah}[domain]
@@ -104,6 +145,8 @@ def build_model_xml(domain: str, hurdles: bool) -> tuple[str, dict[str, Any]]:
                     "mass": "0",
                 },
             )
+    if touch:
+        _add_touch_sensors(root, domain)
     return ET.tostring(root, encoding="unicode"), assets
 
 
@@ -205,22 +248,24 @@ class HurdleCheetah(cheetah.Cheetah):
         super().initialize_episode(physics)
 
 
-def make_walker(move_speed: float, hurdles: bool = True) -> control.Environment:
+def make_walker(move_speed: float, hurdles: bool = True, touch: bool = False) -> control.Environment:
     """Build the (hurdle) walker as a dm_control environment: 0.025 s control, 0.0025 s physics, 1000 steps.
 
     :param move_speed: 1 (walk) or 8 (run).
     :param hurdles: add CoRAL's hurdles.
+    :param touch: add the feet's touch sensors.
     """
-    physics = HurdleWalkerPhysics.from_xml_string(*build_model_xml("walker", hurdles))
+    physics = HurdleWalkerPhysics.from_xml_string(*build_model_xml("walker", hurdles, touch))
     task = HurdleWalker(move_speed=move_speed, hurdles=hurdles)
     return control.Environment(physics, task, time_limit=WALKER_TIME_LIMIT, control_timestep=walker._CONTROL_TIMESTEP)
 
 
-def make_cheetah(hurdles: bool = True) -> control.Environment:
+def make_cheetah(hurdles: bool = True, touch: bool = False) -> control.Environment:
     """Build the (hurdle) cheetah run task as a dm_control environment: 0.01 s control and physics, 1000 steps.
 
     :param hurdles: add CoRAL's hurdles.
+    :param touch: add the feet's touch sensors.
     """
-    physics = cheetah.Physics.from_xml_string(*build_model_xml("cheetah", hurdles))
+    physics = cheetah.Physics.from_xml_string(*build_model_xml("cheetah", hurdles, touch))
     task = HurdleCheetah(hurdles=hurdles)
     return control.Environment(physics, task, time_limit=CHEETAH_TIME_LIMIT)

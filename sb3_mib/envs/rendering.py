@@ -22,6 +22,12 @@ Render qualities of the egocentric camera (``render_quality=``):
   HurdleCheetahRun 41 -> 502 (12x), AntEmpty 184 -> 319 (1.7x: no hurdles, little to shadow or
   reflect, and its physics is a larger share of the step). In paper quality rendering is almost all
   of a step's cost.
+
+Colour and depth from one render pass (the ``"depth"`` sensor, issue 19): :class:`ColourDepthReader` draws the
+egocentric scene once (``mjv_updateScene`` and ``mjr_render``) and reads both buffers of that one frame with a single
+``mjr_readPixels``. dm_control's ``Camera.render(depth=True)`` would draw the scene a second time for the depth
+buffer alone; in paper quality the draw (shadows, reflections, multisampling) is nearly all of a render's cost, so
+one draw read twice is the cheapest way to both (``benchmarks/env_throughput.py``'s ``rgbd/s`` against ``render/s``).
 """
 
 from __future__ import annotations
@@ -32,6 +38,8 @@ import sys
 import warnings
 from collections.abc import Callable
 from typing import Any
+
+import numpy as np
 
 RENDER_QUALITIES = ("paper", "fast")
 
@@ -185,6 +193,68 @@ def apply_render_quality(camera: Any, quality: str) -> None:
         flags[mujoco.mjtRndFlag.mjRND_SHADOW] = 0
         flags[mujoco.mjtRndFlag.mjRND_REFLECTION] = 0
         flags[mujoco.mjtRndFlag.mjRND_SKYBOX] = 0
+
+
+class ColourDepthReader:
+    """The colour image and the depth map of a dm_control ``Camera`` from one draw of its scene.
+
+    Does what ``camera.render()`` does (update the scene with the camera's options, draw it, read the pixels) and
+    reads the depth buffer in the same ``mjr_readPixels`` call, so the colour image is byte for byte the one
+    ``camera.render()`` gives for the same state. The camera's scene flags (``apply_render_quality``) apply.
+
+    :param physics: the dm_control ``Physics`` the camera renders.
+    :param camera: a ``dm_control.mujoco.engine.Camera`` (its GL context must exist: it does once the camera does).
+    :param colour: also read the colour buffer (False: depth only).
+    """
+
+    def __init__(self, physics: Any, camera: Any, colour: bool = True):
+        import mujoco
+
+        self._mujoco = mujoco
+        self.physics, self.camera = physics, camera
+        height, width = camera.height, camera.width
+        self._rect = mujoco.MjrRect(0, 0, width, height)
+        self._rgb = np.empty((height, width, 3), dtype=np.uint8) if colour else None
+        self._zbuffer = np.empty((height, width), dtype=np.float32)
+        # OpenGL's clipping planes of this model (MuJoCo's visual/map znear and zfar are in units of the extent).
+        extent = float(physics.model.stat.extent)
+        self.near = float(physics.model.vis.map.znear) * extent
+        self.far = float(physics.model.vis.map.zfar) * extent
+
+    def _draw(self) -> None:
+        context = self.physics.contexts.mujoco.ptr
+        self._mujoco.mjr_render(self._rect, self.camera.scene.ptr, context)
+        self._mujoco.mjr_readPixels(self._rgb, self._zbuffer, self._rect, context)
+
+    def render(self) -> tuple[np.ndarray | None, np.ndarray]:
+        """Draw the scene once and read it.
+
+        :return: the colour image, uint8 (H, W, 3) (None when ``colour`` is False), and the depth, float32 (H, W):
+            each pixel's distance from the camera along its optical axis, in metres (the far clipping plane where
+            nothing is drawn). Both are views of buffers that the next call overwrites, top row first.
+        """
+        self.camera.update()
+        with self.physics.contexts.gl.make_current() as ctx:
+            ctx.call(self._draw)
+        to_pixels = self.physics.contexts.gl.to_pixels  # OpenGL's first row is the image's bottom one
+        rgb = None if self._rgb is None else to_pixels(self._rgb)
+        return rgb, zbuffer_to_metres(to_pixels(self._zbuffer), self.near, self.far)
+
+
+def zbuffer_to_metres(zbuffer: np.ndarray, near: float, far: float) -> np.ndarray:
+    """Depth in metres from OpenGL's depth buffer of a perspective projection.
+
+    The buffer holds ``z_b = (1/near - 1/d) / (1/near - 1/far)`` for a point at distance ``d`` along the optical
+    axis (0 at the near plane, 1 at the far one); inverted, ``d = near / (1 - z_b (1 - near/far))``.
+
+    :param zbuffer: float (H, W) depth-buffer values in [0, 1].
+    :param near: distance of the near clipping plane (m).
+    :param far: distance of the far clipping plane (m).
+    :return: float32 (H, W), metres.
+    """
+    out = np.multiply(zbuffer, np.float32(near / far - 1.0), dtype=np.float32)
+    out += np.float32(1.0)
+    return np.divide(np.float32(near), out, out=out)
 
 
 def disable_multisampling(physics: Any) -> None:
