@@ -13,8 +13,8 @@ The scale-down from the paper, stated because results at this size say nothing a
 fast rendering, batch 64, 256-unit hidden layers instead of 1024, 500 random steps instead of 1000, and
 bf16 mixed precision (:mod:`sb3_mib.precision`; ``--precision fp32`` for the paper's). The MIB model itself
 (encoders, stochastic bottleneck, InfoNCE with the bilinear score) is the paper's. At this budget batch 64
-learns where batch 32 does not yet: three seeds of each, evaluated on 5 episodes, ended at 70.3 +- 14.6
-against 45.6 +- 8.5 (a random policy: 33.3).
+learns more often than batch 32: evaluated on 5 episodes, four runs ended at 56.6, 54.8, 99.6 and 32.7, three
+with batch 32 at 60.5, 45.4 and 31.0 (a random policy: 33.3); see the README for the time it takes.
 """
 
 from __future__ import annotations
