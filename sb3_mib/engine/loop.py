@@ -208,15 +208,12 @@ class StepLoopSAC(SB3SAC):
         """
         if not self._metric_sums:
             return
-        names, means = self._pending_means()
+        names = list(self._metric_sums)
+        means = th.stack([self._metric_sums[name] / self._metric_counts[name] for name in names]).cpu().numpy()
         self._metric_sums, self._metric_counts = {}, {}
         self._raise_if_not_finite(names, means)
         for name, value in zip(names, means, strict=True):
             self._logger.record(f"train/{name}", float(value))
-
-    def _pending_means(self) -> tuple[list[str], np.ndarray]:
-        names = list(self._metric_sums)
-        return names, th.stack([self._metric_sums[name] / self._metric_counts[name] for name in names]).cpu().numpy()
 
     def _raise_if_not_finite(self, names: list[str], means: np.ndarray) -> None:
         bad = [f"train/{name} = {value}" for name, value in zip(names, means, strict=True) if not np.isfinite(value)]
@@ -270,11 +267,7 @@ class StepLoopSAC(SB3SAC):
             try:
                 return super().predict(observation, state, episode_start, deterministic)
             except ValueError:
-                if self._metric_sums:  # a NaN policy after a diverged update: say which loss, not which distribution
-                    names, means = self._pending_means()
-                    if not np.isfinite(means).all():
-                        self._metric_sums, self._metric_counts = {}, {}
-                        self._raise_if_not_finite(names, means)
+                self._record_metrics()  # a NaN policy after a diverged update: name the loss, not the distribution
                 raise
 
     def save(self, path: Any, exclude: Any = None, include: Any = None) -> None:
