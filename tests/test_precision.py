@@ -110,6 +110,26 @@ def test_bf16_gradients_match_fp32_with_sac_ae_actor_encoder():
         assert th.nn.functional.cosine_similarity(actual[role], expected[role], dim=0).item() > GRADIENT_COSINE, role
 
 
+def test_bf16_step_reads_the_weights_its_optimizer_steps_left():
+    """Autocast caches the bf16 copy of each parameter for its whole region, blind to in-place updates. One gradient
+    step is one region, so after the critic's step the actor's Q values must come from the stepped weights (SAC-AE's
+    order), not from the copies cast before it."""
+    model = build("mib", "bf16")
+    model.learn(64)
+    policy = model.policy
+    data = model.replay_buffer.sample(BATCH)
+    inputs = model._shifted_inputs(data.observations)
+    with autocast("bf16", model.device):
+        q_before = policy.q_values(policy.encoder(inputs), data.actions)
+        model._step("critic", th.autograd.grad(q_before.float().mean(), model._critic_params))
+        with th.no_grad():
+            q_after = policy.q_values(policy.encoder(inputs), data.actions)
+    with autocast("bf16", model.device), th.no_grad():  # a new region: every parameter cast afresh
+        q_fresh = policy.q_values(policy.encoder(inputs), data.actions)
+    assert not th.equal(q_after, q_before.detach())
+    th.testing.assert_close(q_after, q_fresh, rtol=0, atol=0)
+
+
 def test_bf16_loss_trajectories_track_fp32_over_hundreds_of_updates():
     """300 updates on the same minibatches and noise: bf16's critic, actor and MIB losses follow fp32's, window by
     window, and both fall the same way."""

@@ -104,6 +104,9 @@ class StepLoopSAC(SB3SAC):
         for param, grad in zip([p for group in optimizer.param_groups for p in group["params"]], grads, strict=True):
             param.grad = grad
         optimizer.step()
+        # Autocast caches each parameter's bf16 copy for the whole region, blind to in-place updates: without this the
+        # rest of the step (the actor judged by the Q networks as the critic's step left them) would read stale weights.
+        th.clear_autocast_cache()
 
     def train(self, gradient_steps: int, batch_size: int = 64) -> None:
         if not self._engine_trains:
