@@ -8,13 +8,18 @@ It runs the three commands of the full pipeline in turn, printing each one so it
 3. ``python -m sb3_mib.plots``: the learning curve as a PNG, with a random policy's return as a reference line
    (what the curve must clear to show that anything was learned).
 
+The task is Hurdle Cheetah Run: the cheetah's reward is its forward speed at every step, so what a short run has
+learned shows in its return. On Hurdle Walker Walk the same budget is a coin toss: a walker that has not yet
+learned to get past the first hurdles lies on the floor for the rest of the episode and scores like a random
+policy (four runs ended at 56.6, 54.8, 99.6 and 32.7, random 33.3).
+
 The scale-down from the paper, stated because results at this size say nothing about the paper's numbers:
-6000 agent steps (12K environment steps, against the paper's 500K), 48x48 images instead of 84x84,
-fast rendering, batch 64, 256-unit hidden layers instead of 1024, 500 random steps instead of 1000, and
+5000 agent steps (20K environment steps at the action repeat of 4, against the paper's 1M), 48x48 images instead
+of 84x84, fast rendering, batch 64, 256-unit hidden layers instead of 1024, 500 random steps instead of 1000, and
 bf16 mixed precision (:mod:`sb3_mib.precision`; ``--precision fp32`` for the paper's). The MIB model itself
-(encoders, stochastic bottleneck, InfoNCE with the bilinear score) is the paper's. At this budget batch 64
-learns more often than batch 32: evaluated on 5 episodes, four runs ended at 56.6, 54.8, 99.6 and 32.7, three
-with batch 32 at 60.5, 45.4 and 31.0 (a random policy: 33.3); see the README for the time it takes.
+(encoders, stochastic bottleneck, InfoNCE with the bilinear score) is the paper's. Measured on our 2-core CPU,
+seeds 0, 1 and 2: 280-318 s of training each, final clean returns (10 episodes) 68.4, 44.5 and 47.9 against a
+random policy's 12.0; see the README.
 """
 
 from __future__ import annotations
@@ -26,6 +31,7 @@ import time
 from collections.abc import Sequence
 from pathlib import Path
 
+DEFAULT_ENV = "sb3_mib/HurdleCheetahRun-v0"
 POLICY_KWARGS = (
     "dict(net_arch=[256, 256], projection_hidden_dim=256, "
     "features_extractor_kwargs=dict(vector_hidden_dim=256, fusion_hidden_dim=256))"
@@ -77,10 +83,10 @@ def main(argv: Sequence[str] | None = None) -> None:
     :param argv: arguments without the program name (default: ``sys.argv[1:]``).
     """
     parser = argparse.ArgumentParser(prog="python -m sb3_mib.quickstart", description=__doc__.split("\n\n")[0])
-    parser.add_argument("--env", default="sb3_mib/HurdleWalkerWalk-v0", help="task id")
-    parser.add_argument("-n", "--n-timesteps", type=int, default=6000, help="training budget in AGENT steps (6000)")
+    parser.add_argument("--env", default=DEFAULT_ENV, help=f"task id ({DEFAULT_ENV})")
+    parser.add_argument("-n", "--n-timesteps", type=int, default=5000, help="training budget in AGENT steps (5000)")
     parser.add_argument("--seeds", type=int, nargs="+", default=[0], help="training seeds (two or more: a CI band)")
-    parser.add_argument("--eval-episodes", type=int, default=5, help="evaluation episodes per condition (5)")
+    parser.add_argument("--eval-episodes", type=int, default=10, help="evaluation episodes per condition (10)")
     parser.add_argument("-f", "--folder", type=Path, default=Path("quickstart"), help="output folder (quickstart/)")
     parser.add_argument("--env-kwargs", nargs="+", default=[], help="more env options, rl-zoo3 syntax (image_size:64)")
     parser.add_argument("--precision", choices=["bf16", "fp32"], default="bf16", help="training precision (bf16)")

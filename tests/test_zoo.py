@@ -237,22 +237,23 @@ def test_quickstart_pipeline_at_a_tiny_scale(tmp_path: Path, capsys: pytest.Capt
     """The README's main job (``python -m sb3_mib.quickstart``), cut to 60 steps and 10-step episodes."""
     from sb3_mib import quickstart
 
+    env_id, env_dir = quickstart.DEFAULT_ENV, quickstart.DEFAULT_ENV.replace("/", "-")
     folder = tmp_path / "qs"
     quickstart.main(
         ["-n", "60", "--eval-episodes", "1", "-f", str(folder), "--env-kwargs", "image_size:32", "max_episode_steps:10"]
     )
     out = capsys.readouterr().out
     assert "$ python -m sb3_mib.train --algo mib_sac" in out and "| mib_sac | 1 |" in out
-    assert (folder / "mib_sac" / f"{ENV_DIR}_1" / f"{ENV_DIR}.zip").is_file()
+    assert (folder / "mib_sac" / f"{env_dir}_1" / f"{env_dir}.zip").is_file()
     from sb3_mib import SAC
 
-    assert SAC.load(folder / "mib_sac" / f"{ENV_DIR}_1" / f"{ENV_DIR}.zip").precision == "bf16"  # through -params
+    assert SAC.load(folder / "mib_sac" / f"{env_dir}_1" / f"{env_dir}.zip").precision == "bf16"  # through -params
     assert (folder / "evaluation" / "evaluation.md").is_file()
     assert (folder / "learning_curve.png").read_bytes()[:4] == b"\x89PNG"
     # The curve's reference line: a random policy on the run's own env options (32x32, 10-step episodes).
     from sb3_mib.rollouts import random_policy_returns
 
-    expected = np.mean(random_policy_returns(ENV_ID, {"image_size": 32, "render_quality": "fast", "max_episode_steps": 10}, 1))
+    expected = np.mean(random_policy_returns(env_id, {"image_size": 32, "render_quality": "fast", "max_episode_steps": 10}, 1))
     assert f"random policy: mean return {expected:.1f} over 1 episodes" in out
 
 
