@@ -20,8 +20,11 @@ path. It also reports the compile time (the first two gradient steps: both varia
 
 With ``--precision`` it measures each contender (``--methods``) in each precision (issue 16), eager and, with
 ``--compile``, compiled too. The target on this CPU: MIB bf16 eager at least 3x MIB fp32 eager, and bf16 compiled
-faster than bf16 eager. It also times a bf16 GEMM (this CPU's matmul peak, as torch reaches it) and MIB's image
-encoder alone (forward and backward at the paper's batch), and reports the fraction of that peak the encoder reaches.
+faster than bf16 eager. Besides the ratio of the medians it reports the paired one, the median over rounds of each
+round's bf16 / fp32 (timed back to back, so that a drift of the machine's own speed cancels out; this 2-core CPU's
+fp32 speed moves by 10-20% between runs), with its range; the 3x target is judged on that. It also times a bf16
+GEMM (this CPU's matmul peak, as torch reaches it) and MIB's image encoder alone (forward and backward at the
+paper's batch), and reports the fraction of that peak the encoder reaches.
 
 With ``--actor-pass`` it measures the cost of SAC-AE's step order (issue 17): the actor judged on the encoder as the
 critic's step left it, one more forward pass without gradient every actor update, against the order before, where
@@ -266,12 +269,17 @@ def main() -> None:
         samples, results, warmup_seconds = measure(variants, args, device)
         ratios: dict[str, float] = {}
         targets: dict[str, bool] = {}
+        paired_ranges: dict[str, tuple[float, float]] = {}
         if {"fp32", "bf16"} <= set(args.precision):
             for name in methods:
                 ratios[f"{name} bf16 / fp32 eager"] = results[f"{name}/bf16/eager"] / results[f"{name}/fp32/eager"]
+                # Round by round: the two were timed back to back, so a drift of the machine's speed cancels out.
+                paired = np.divide(samples[f"{name}/bf16/eager"], samples[f"{name}/fp32/eager"])
+                ratios[f"{name} bf16 / fp32 eager, paired"] = float(np.median(paired))
+                paired_ranges[name] = (float(paired.min()), float(paired.max()))
             if "mib" in methods:
-                ratio = ratios["mib bf16 / fp32 eager"]
-                targets["mib bf16 eager >= 3x mib fp32 eager"] = ratio >= 3.0
+                ratio = ratios["mib bf16 / fp32 eager, paired"]
+                targets["mib bf16 eager >= 3x mib fp32 eager (paired median)"] = ratio >= 3.0
                 if args.compile:
                     best = max(results["mib/bf16/compiled"], results["mib/bf16/eager"]) / results["mib/fp32/eager"]
                     ratios["mib best bf16 / fp32 eager"] = best
@@ -284,7 +292,9 @@ def main() -> None:
             if "mib" in methods and "bf16" in args.precision:
                 targets["mib bf16 compiled > bf16 eager"] = ratios["mib bf16 compiled / eager"] > 1.0
         for name, value in ratios.items():
-            print(f"{name:36s} {value:.3f}x")
+            method = name.split()[0]
+            spread = paired_ranges[method] if name.endswith("paired") else None
+            print(f"{name:42s} {value:.3f}x" + (f"  (rounds {spread[0]:.2f}-{spread[1]:.2f}x)" if spread else ""))
         for name, met in targets.items():
             print(f"target {name}: {'met' if met else 'MISSED'}")
         peak = gemm_peak(th.bfloat16, device)
@@ -302,7 +312,8 @@ def main() -> None:
             else {}
         )
         report.update(samples=samples, steps_per_second=results, ratios=ratios, targets_met=targets,
-                      bf16_gemm_flop_per_s=peak, image_encoder=encoder, bf16_compile_seconds=compile_seconds)  # fmt: skip
+                      bf16_gemm_flop_per_s=peak, image_encoder=encoder, bf16_compile_seconds=compile_seconds,
+                      paired_ratio_ranges=paired_ranges)  # fmt: skip
         suffix = "_compile" if args.compile else ""
         output = args.output or results_dir / f"update_throughput_precision{suffix}_{device.split(':')[0]}.json"
     elif args.actor_pass:
