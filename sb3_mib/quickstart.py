@@ -9,9 +9,9 @@ It runs the three commands of the full pipeline in turn, printing each one so it
    (what the curve must clear to show that anything was learned).
 
 The task is Hurdle Cheetah Run: the cheetah's reward is its forward speed at every step, so what a short run has
-learned shows in its return. On Hurdle Walker Walk the same budget is a coin toss: a walker that has not yet
-learned to get past the first hurdles lies on the floor for the rest of the episode and scores like a random
-policy (four runs ended at 56.6, 54.8, 99.6 and 32.7, random 33.3).
+learned shows in its return. On Hurdle Walker Walk the same training time (6000 agent steps) is a coin toss: a walker
+that has not yet learned to get past the first hurdles lies on the floor for the rest of the episode and scores like a
+random policy (four runs ended at 56.6, 54.8, 99.6 and 32.7, random 33.3).
 
 The scale-down from the paper, stated because results at this size say nothing about the paper's numbers:
 5000 agent steps (20K environment steps at the action repeat of 4, against the paper's 1M), 48x48 images instead
