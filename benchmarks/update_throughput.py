@@ -283,6 +283,9 @@ def main() -> None:
                 if args.compile:
                     best = max(results["mib/bf16/compiled"], results["mib/bf16/eager"]) / results["mib/fp32/eager"]
                     ratios["mib best bf16 / fp32 eager"] = best
+                    paired = np.divide(samples["mib/bf16/compiled"], samples["mib/fp32/eager"])
+                    ratios["mib bf16 compiled / fp32 eager, paired"] = float(np.median(paired))
+                    paired_ranges["mib compiled"] = (float(paired.min()), float(paired.max()))
         if args.compile:
             for name in methods:
                 for precision in args.precision:
@@ -292,7 +295,7 @@ def main() -> None:
             if "mib" in methods and "bf16" in args.precision:
                 targets["mib bf16 compiled > bf16 eager"] = ratios["mib bf16 compiled / eager"] > 1.0
         for name, value in ratios.items():
-            method = name.split()[0]
+            method = "mib compiled" if name.startswith("mib bf16 compiled / fp32") else name.split()[0]
             spread = paired_ranges[method] if name.endswith("paired") else None
             print(f"{name:42s} {value:.3f}x" + (f"  (rounds {spread[0]:.2f}-{spread[1]:.2f}x)" if spread else ""))
         for name, met in targets.items():

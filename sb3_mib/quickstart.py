@@ -32,6 +32,8 @@ from collections.abc import Sequence
 from pathlib import Path
 
 DEFAULT_ENV = "sb3_mib/HurdleCheetahRun-v0"
+# Episodes of each evaluation during training (the curve's points): with 2, one point moved by 25 either way.
+TRAINING_EVAL_EPISODES = 5
 POLICY_KWARGS = (
     "dict(net_arch=[256, 256], projection_hidden_dim=256, "
     "features_extractor_kwargs=dict(vector_hidden_dim=256, fusion_hidden_dim=256))"
@@ -60,7 +62,7 @@ def commands(
     """
     train = [
         "sb3_mib.train", "--algo", "mib_sac", "--env", env_id, "-n", str(n_timesteps), "--progress",
-        "-f", str(folder), "--eval-freq", str(max(n_timesteps // 4, 1)), "--eval-episodes", "2",
+        "-f", str(folder), "--eval-freq", str(max(n_timesteps // 4, 1)), "--eval-episodes", str(TRAINING_EVAL_EPISODES),
         "--env-kwargs", "image_size:48", "render_quality:'fast'", *env_kwargs,
         "-params", "batch_size:64", "learning_starts:500", "buffer_size:10000", f"policy_kwargs:{POLICY_KWARGS}",
         f"precision:{precision!r}",
