@@ -9,7 +9,7 @@ It runs the three commands of the full pipeline in turn, printing each one so it
    (what the curve must clear to show that anything was learned).
 
 The task is Hurdle Cheetah Run: the cheetah's reward is its forward speed at every step, so what a short run has
-learned shows in its return. On Hurdle Walker Walk the same training time (6000 agent steps) is a coin toss: a walker
+learned shows in its return. On Hurdle Walker Walk, 6000 agent steps were unreliable: a walker
 that has not yet learned to get past the first hurdles lies on the floor for the rest of the episode and scores like a
 random policy (four runs ended at 56.6, 54.8, 99.6 and 32.7, random 33.3).
 
@@ -18,7 +18,7 @@ The scale-down from the paper, stated because results at this size say nothing a
 of 84x84, fast rendering, batch 64, 256-unit hidden layers instead of 1024, 500 random steps instead of 1000, and
 bf16 mixed precision (:mod:`sb3_mib.precision`; ``--precision fp32`` for the paper's). The MIB model itself
 (encoders, stochastic bottleneck, InfoNCE with the bilinear score) is the paper's. Measured on our 2-core CPU,
-seeds 0, 1 and 2: 280-318 s of training each, final clean returns (10 episodes) 68.4, 44.5 and 47.9 against a
+seeds 0, 1 and 2: 299-335 s of training each, final clean returns (10 episodes) 68.4, 44.5 and 47.9 against a
 random policy's 12.0; see the README.
 """
 
