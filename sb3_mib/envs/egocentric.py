@@ -46,7 +46,14 @@ from dm_control.mujoco import engine  # noqa: E402
 from shimmy.dm_control_compatibility import DmControlCompatibilityV0  # noqa: E402
 
 from sb3_mib.envs.perturbations import ProprioNoise, background_mask  # noqa: E402
-from sb3_mib.envs.sensors import DEFAULT_SENSORS, VECTOR_SENSORS, check_sensors, depth_to_uint8, touch_observation  # noqa: E402
+from sb3_mib.envs.sensors import (  # noqa: E402
+    DEFAULT_SENSORS,
+    VECTOR_SENSORS,
+    check_sensors,
+    depth_to_uint8,
+    touch_observation,
+    touch_sensor_names,
+)
 from sb3_mib.envs.videos import composite, make_video_source  # noqa: E402
 
 MIN_IMAGE_SIZE = 16
@@ -110,9 +117,6 @@ _ANT_PROPRIO = tuple(
     (f"walker/{name}", slice(None))
     for name in ("joints_pos", "joints_vel", "sensors_gyro", "sensors_velocimeter", "sensors_touch")
 )
-# The sites and sensors that sb3_mib.envs.hurdles adds with touch=True (hurdles.touch_sensor_names, without the import).
-_WALKER_TOUCH = ("right_foot_touch", "left_foot_touch")
-_CHEETAH_TOUCH = ("bfoot_touch", "ffoot_touch")
 # dm_control's Ant has 9 touch sensors (all in its proprio's sensors_touch): the torso's, one per leg segment
 # (*_leg_touch) and one per foot (*_ankle_touch, on the *_foot bodies); the feet's are these four.
 _ANT_TOUCH = tuple(f"walker/{leg}_ankle_touch" for leg in ("front_left", "front_right", "back_right", "back_left"))
@@ -138,7 +142,7 @@ def _walker_spec(move_speed: float, hurdles: bool) -> TaskSpec:
         "egocentric",
         "side",
         _named_geoms("floor"),
-        _WALKER_TOUCH,
+        touch_sensor_names("walker"),
     )
 
 
@@ -154,7 +158,7 @@ def _cheetah_spec(hurdles: bool) -> TaskSpec:
         "egocentric",
         "side",
         _named_geoms("ground"),
-        _CHEETAH_TOUCH,
+        touch_sensor_names("cheetah"),
     )
 
 
@@ -315,12 +319,12 @@ class EgocentricEnv(DmControlCompatibilityV0):
         return self._with_background(rgb).transpose(2, 0, 1)
 
     def _render_frames(self) -> tuple[np.ndarray | None, np.ndarray | None]:
-        """The current colour frame (3, H, W) and depth frame (H, W) uint8, each None when not a sensor."""
+        """The current colour frame (3, H, W) uint8 and depth (H, W) in metres, each None when not a sensor; the
+        depth is a view of the reader's buffer, valid until the next render."""
         if self._depth_reader is None:
             return (self._frame() if self.camera is not None else None), None
         rgb, metres = self._depth_reader.render()  # one draw; depth is the geometry, whatever the background
-        depth = depth_to_uint8(metres)
-        return (None if rgb is None else self._with_background(rgb).transpose(2, 0, 1)), depth
+        return (None if rgb is None else self._with_background(rgb).transpose(2, 0, 1)), metres
 
     def _proprio(self, observation: dict[str, Any]) -> np.ndarray:
         parts = [np.asarray(observation[key], dtype=np.float32).reshape(-1)[sl] for key, sl in self.task_spec.proprio]
@@ -358,11 +362,12 @@ class EgocentricEnv(DmControlCompatibilityV0):
         timestep = self._env.reset()
         if self.video_source is not None:
             self.video_source.reset(self._bg_rng)
-        frame, depth = self._render_frames()
+        frame, metres = self._render_frames()
         if frame is not None:
             self._stack[:] = np.tile(frame, (self.frame_stack, 1, 1))
-        if depth is not None:
-            self._depth_stack[:] = depth
+        if metres is not None:
+            depth_to_uint8(metres, out=self._depth_stack[0])
+            self._depth_stack[1:] = self._depth_stack[0]
         return self._obs(timestep.observation), {}
 
     def step(self, action: np.ndarray) -> tuple[dict[str, np.ndarray], float, bool, bool, dict]:
@@ -379,13 +384,13 @@ class EgocentricEnv(DmControlCompatibilityV0):
             if timestep.last():
                 break
         # Shift the stacks one frame towards the front (oldest first), newest frame into the last slot.
-        frame, depth = self._render_frames()
+        frame, metres = self._render_frames()
         if frame is not None:
             self._stack[:-3] = self._stack[3:]
             self._stack[-3:] = frame
-        if depth is not None:
+        if metres is not None:
             self._depth_stack[:-1] = self._depth_stack[1:]
-            self._depth_stack[-1] = depth
+            depth_to_uint8(metres, out=self._depth_stack[-1])  # encoded straight into its slot
         terminated = truncated = False
         if timestep.last():
             terminated = bool(timestep.discount == 0)

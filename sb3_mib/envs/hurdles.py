@@ -33,6 +33,8 @@ import numpy as np  # noqa: E402
 from dm_control.rl import control  # noqa: E402
 from dm_control.suite import cheetah, walker  # noqa: E402
 
+from sb3_mib.envs.sensors import FOOT_GEOMS, touch_sensor_names  # noqa: E402
+
 N_HURDLES = 100
 HURDLE_HALF_X = 0.1
 HURDLE_HALF_Y = 0.8
@@ -49,8 +51,6 @@ _CAMERAS = {
     "cheetah": {"pos": "0.6 0 0.1", "euler": "0 300 -90", "fovy": "70"},
 }
 FLOOR_GEOM = {"walker": "floor", "cheetah": "ground"}
-# The feet whose contacts the touch sensors measure (their geom and body share the name in dm_control's XML).
-FOOT_GEOMS = {"walker": ("right_foot", "left_foot"), "cheetah": ("bfoot", "ffoot")}
 # How much larger in radius than its foot capsule a touch sensor's zone is (m). MuJoCo counts a contact of the
 # site's body when the ray from the contact point along its normal meets the zone, so a slightly larger zone
 # catches every contact of the foot and none of the shin's (another body).
@@ -59,14 +59,6 @@ TOUCH_SITE_GROUP = 4  # MuJoCo draws site groups 0-2 by default: the egocentric 
 
 WALKER_TIME_LIMIT = 25.0  # s = 1000 control steps of 0.025 s
 CHEETAH_TIME_LIMIT = 10.0  # s = 1000 control steps of 0.01 s
-
-
-def touch_sensor_names(domain: str) -> tuple[str, ...]:
-    """Names of the feet's touch sensors (and their sites) that ``build_model_xml(..., touch=True)`` adds.
-
-    :param domain: ``"walker"`` or ``"cheetah"``.
-    """
-    return tuple(f"{foot}_touch" for foot in FOOT_GEOMS[domain])
 
 
 def _add_touch_sensors(root: ET.Element, domain: str) -> None:

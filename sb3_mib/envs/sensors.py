@@ -41,6 +41,10 @@ DEFAULT_SENSORS = ("image", "proprio")  # the paper's pair
 IMAGE_SENSORS = ("image", "depth")  # stacked frame by frame along the channel axis
 VECTOR_SENSORS = ("proprio", "touch")  # one float32 vector each, not stacked
 
+# The feet whose contacts the walker's and cheetah's touch sensors measure (their geom and body share the name in
+# dm_control's XML); sb3_mib.envs.hurdles adds a site and a sensor named touch_sensor_names(domain) on each.
+FOOT_GEOMS = {"walker": ("right_foot", "left_foot"), "cheetah": ("bfoot", "ffoot")}
+
 # Depth encoding: linear, 0 m -> 0, DEPTH_FAR_METRES -> 255.
 DEPTH_FAR_METRES = 12.75
 DEPTH_METRES_PER_LEVEL = DEPTH_FAR_METRES / 255  # 0.05 m
@@ -61,6 +65,14 @@ def check_sensors(sensors: Any) -> tuple[str, ...]:
     if len(set(sensors)) != len(sensors):
         raise ValueError(f"sensors={tuple(sensors)!r} names a sensor twice; {hint}")
     return tuple(name for name in SENSORS if name in sensors)
+
+
+def touch_sensor_names(domain: str) -> tuple[str, ...]:
+    """Names of the feet's touch sensors (and their sites) that ``hurdles.build_model_xml(..., touch=True)`` adds.
+
+    :param domain: ``"walker"`` or ``"cheetah"``.
+    """
+    return tuple(f"{foot}_touch" for foot in FOOT_GEOMS[domain])
 
 
 def touch_observation(forces: np.ndarray) -> np.ndarray:
