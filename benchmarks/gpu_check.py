@@ -42,6 +42,7 @@ from stable_baselines3.common.callbacks import BaseCallback
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))  # run from a checkout without installing it (PYTHONPATH may hold only the wheels)
 import sb3_mib  # noqa: E402  (registers the env ids, also in SubprocVecEnv's workers, which import this module)
+from sb3_mib import hardware  # noqa: E402
 
 BENCHMARKS = ROOT / "benchmarks"
 JUNIT = Path("/tmp/gpu_check_precision_tests.xml")  # outside --out: the folder keeps to 8 files
@@ -106,7 +107,7 @@ def train(out: Path, agent_steps: int, n_envs: int, seconds: float, smoke: bool 
     env = make_vec_env("sb3_mib/HurdleWalkerWalk-v0", n_envs=n_envs, seed=0, vec_env_cls=SubprocVecEnv, env_kwargs=env_kwargs)
     eval_env = make_vec_env("sb3_mib/HurdleWalkerWalk-v0", n_envs=1, seed=1000, env_kwargs=env_kwargs)
     settings = {"compile": False, "learning_starts": 100, "batch_size": 32} if smoke else {"compile": True}
-    th.backends.cuda.matmul.allow_tf32 = th.backends.cudnn.allow_tf32 = precision == "tf32"
+    hardware.set_tf32(precision == "tf32")
     settings["precision"] = "bf16" if precision == "bf16" else "fp32"
     model = sb3_mib.SAC("MIBPolicy", env, gradient_steps=-1, seed=0, **settings)
     model.set_logger(configure(str(out / "train_log"), ["csv"]))
@@ -140,7 +141,7 @@ def train(out: Path, agent_steps: int, n_envs: int, seconds: float, smoke: bool 
         if name in progress:
             axis.plot(progress["time/total_timesteps"] * 2, progress[name])
         axis.set(title=name, xlabel="environment steps")
-    where = th.cuda.get_device_name(0) if th.cuda.is_available() else "cpu (smoke test)"
+    where = hardware.describe("cuda") if hardware.cuda() is not None else "cpu (smoke test)"
     figure.suptitle(f"MIB, Hurdle Walker Walk, fast path on {where}, {precision}")
     figure.tight_layout()
     figure.savefig(out / "training_curves.png", dpi=110)
@@ -250,11 +251,11 @@ def main() -> None:
     parser.add_argument("--train-only", action="store_true", help=argparse.SUPPRESS)  # the training step's subprocess
     parser.add_argument("--precision", default="fp32", help=argparse.SUPPRESS)  # the training step's precision
     args = parser.parse_args()
-    if not th.cuda.is_available() and not args.smoke:
+    if hardware.cuda() is None and not args.smoke:
         print(f"gpu_check: no CUDA device here (torch {th.__version__}, CUDA {th.version.cuda}): nothing to check.")
         print("Run it on a GPU machine (see this script's docstring for one without internet).")
         return
-    device = "cuda" if th.cuda.is_available() else "cpu"
+    device = hardware.default_device()
     os.environ.setdefault("MUJOCO_GL", "egl")
     args.out.mkdir(parents=True, exist_ok=True)
     if args.train_only:
@@ -265,10 +266,10 @@ def main() -> None:
     log = args.out / "log.txt"
     log.write_text("")
     summary: dict = {
-        "device": th.cuda.get_device_name(0) if device == "cuda" else "cpu (--smoke: these figures measure nothing)",
+        "device": hardware.describe(device) if device == "cuda" else "cpu (--smoke: these figures measure nothing)",
         "torch": th.__version__,
         "cuda": th.version.cuda,
-        "tf32_defaults": {"matmul": th.backends.cuda.matmul.allow_tf32, "cudnn": th.backends.cudnn.allow_tf32},
+        "tf32_defaults": hardware.tf32_enabled(),
         "steps": {},
     }
     try:

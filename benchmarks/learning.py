@@ -44,7 +44,6 @@ import argparse
 import dataclasses
 import json
 import os
-import platform
 import shlex
 import sys
 from collections.abc import Sequence
@@ -198,10 +197,10 @@ def grid_specs(
 
 def machine() -> str:
     """What the grid ran on, for the report: CPU cores and, when torch sees one, the GPU."""
-    import torch as th
+    from sb3_mib import hardware
 
-    gpu = f", GPU {th.cuda.get_device_name(0)}" if th.cuda.is_available() else ", no GPU"
-    return f"{os.cpu_count()} CPU cores ({platform.machine()}){gpu}"
+    gpu = f", GPU {hardware.describe('cuda')}" if hardware.cuda() is not None else ", no GPU"
+    return f"{os.cpu_count()} CPU cores ({hardware.describe('cpu')}){gpu}"
 
 
 def random_reference(folder: Path, spec: RunSpec) -> list[float]:

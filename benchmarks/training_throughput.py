@@ -26,7 +26,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import platform
 import time
 from pathlib import Path
 
@@ -38,6 +37,7 @@ from stable_baselines3.common.logger import configure
 from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv
 
 import sb3_mib
+from sb3_mib import hardware
 from sb3_mib.envs.egocentric import TASKS
 from sb3_mib.envs.registration import TASK_IDS
 
@@ -99,7 +99,7 @@ def main() -> None:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--output", type=Path, default=None)
     args = parser.parse_args()
-    device = "cuda" if args.device == "auto" and th.cuda.is_available() else ("cpu" if args.device == "auto" else args.device)
+    device = hardware.default_device() if args.device == "auto" else args.device
     profile = PROFILES[args.profile]
 
     models, results = {}, {}
@@ -148,9 +148,7 @@ def main() -> None:
             "image": "x".join(map(str, model.observation_space["image"].shape)),  # type: ignore[index]
             **profile,
         },
-        "device": th.cuda.get_device_name(0)
-        if device.startswith("cuda")
-        else f"cpu ({platform.processor() or platform.machine()}, {th.get_num_threads()} threads)",
+        "device": hardware.describe(device) + ("" if device.startswith("cuda") else f", {hardware.torch_threads()} threads"),
         "results": results,
         "projected_minutes_per_paper_run": projections,
         "torch": th.__version__,

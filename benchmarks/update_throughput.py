@@ -40,7 +40,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import platform
 import time
 from pathlib import Path
 
@@ -52,7 +51,7 @@ from gymnasium import spaces
 from stable_baselines3.common.buffers import DictReplayBuffer
 from stable_baselines3.common.logger import configure
 
-from sb3_mib import SAC, MIBExtractor
+from sb3_mib import SAC, MIBExtractor, hardware
 from sb3_mib.baselines.registry import make
 
 COMPILE_METHODS = ("mib", "mib_non_loss", "vanilla_sac", "drq_sac", "db_sac", "mummi_sac")
@@ -177,7 +176,7 @@ def time_encoder(precision: str, env: PaperShapedEnv, batch_size: int, device: s
 
     encoder = ConvEncoder(env.observation_space["image"]).to(device)
     pixels = th.randint(0, 256, (batch_size, *env.observation_space["image"].shape), dtype=th.uint8, device=device)
-    images = pixels.contiguous(memory_format=th.channels_last).to(compute_dtype(precision)) / 255.0
+    images = pixels.contiguous(memory_format=hardware.image_memory_format()).to(compute_dtype(precision)) / 255.0
 
     def once() -> None:
         with autocast(precision, device):
@@ -245,20 +244,18 @@ def main() -> None:
     parser.add_argument("--output", type=Path, default=None, help="JSON results (default: benchmarks/results/...)")
     args = parser.parse_args()
     if args.tf32 != "default":
-        th.backends.cuda.matmul.allow_tf32 = th.backends.cudnn.allow_tf32 = args.tf32 == "on"
+        hardware.set_tf32(args.tf32 == "on")
     if args.threads:
         th.set_num_threads(args.threads)
-    device = "cuda" if args.device == "auto" and th.cuda.is_available() else ("cpu" if args.device == "auto" else args.device)
+    device = hardware.default_device() if args.device == "auto" else args.device
     results_dir = Path(__file__).parent / "results"
     report = {
         "benchmark": "update_throughput" + ("_precision" if args.precision else "") + ("_compile" if args.compile else ""),
-        "device": th.cuda.get_device_name(0)
-        if device.startswith("cuda")
-        else f"cpu ({platform.processor() or platform.machine()}, {th.get_num_threads()} threads)",
+        "device": hardware.describe(device) + ("" if device.startswith("cuda") else f", {hardware.torch_threads()} threads"),
         "batch_size": args.batch_size,
         "timed_steps": args.steps,
         "rounds": args.rounds,
-        "tf32": {"matmul": th.backends.cuda.matmul.allow_tf32, "cudnn": th.backends.cudnn.allow_tf32},
+        "tf32": hardware.tf32_enabled(),
         "torch": th.__version__,
         "stable_baselines3": stable_baselines3.__version__,
     }

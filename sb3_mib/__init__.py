@@ -15,6 +15,7 @@ __version__ = "0.1.0"
 
 if TYPE_CHECKING:
     from sb3_mib.encoders import MIBExtractor
+    from sb3_mib.info import system_info
     from sb3_mib.mib import SAC, MIBPolicy
     from sb3_mib.mib import SAC as MIBSAC
 
@@ -24,9 +25,10 @@ _LAZY = {
     "MIBSAC": "sb3_mib.mib",
     "MIBPolicy": "sb3_mib.mib",
     "MIBExtractor": "sb3_mib.encoders",
+    "system_info": "sb3_mib.info",
 }
 
-__all__ = ["MIBSAC", "SAC", "MIBExtractor", "MIBPolicy", "__version__", "register_envs"]
+__all__ = ["MIBSAC", "SAC", "MIBExtractor", "MIBPolicy", "__version__", "register_envs", "system_info"]
 
 
 def __getattr__(name: str) -> Any:

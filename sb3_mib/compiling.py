@@ -20,6 +20,8 @@ from typing import Any, TypeVar
 import torch as th
 from torch.optim.adam import adam as _adam
 
+from sb3_mib import hardware
+
 __all__ = ["CompiledAdam", "compile_step"]
 
 F = TypeVar("F", bound=Callable[..., Any])
@@ -132,8 +134,8 @@ def compile_step(step: F, device: th.device, options: dict[str, Any] | None = No
     :param device: where it runs
     :param options: ``torch.compile`` arguments that replace the defaults (``mode``, ``backend``, ``fullgraph``, ...)
     """
-    cuda = device.type == "cuda"
-    options = {"mode": "reduce-overhead" if cuda else None, "dynamic": False, **(options or {})}
+    cuda = hardware.cuda_graphs(device)
+    options = {**hardware.compile_options(device), **(options or {})}
     compiled = th.compile(_own_code(step), **options)
 
     # Past the recompile limit Dynamo would run the step eagerly without a word: fail instead. (Older torch versions

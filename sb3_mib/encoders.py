@@ -28,6 +28,7 @@ from stable_baselines3.common.torch_layers import BaseFeaturesExtractor
 from torch import nn
 from torch.nn import functional as F
 
+from sb3_mib import hardware
 from sb3_mib.precision import Float32LayerNorm
 
 
@@ -52,9 +53,10 @@ ExtractorT = TypeVar("ExtractorT", bound=nn.Module)
 class _FusedConvReLU(th.autograd.Function):
     """``relu(conv2d(x))`` as one oneDNN kernel (ReLU as a post-op) on CPU bf16, with aten's backward.
 
-    The separate in-place ReLUs took 14% of the eager bf16 MIB step on our CPU (torch.profiler); fused, each feature
-    map is written once. Only where it applies (CPU, bf16, eager): compiled code fuses on its own, and fp32 keeps
-    aten's kernels, so that its numbers stay the same to the bit.
+    The separate in-place ReLUs took 14% of the eager bf16 MIB step on an AMX CPU (torch.profiler); fused, each
+    feature map is written once. Only where it applies (bf16, eager, a CPU with native bf16:
+    :func:`sb3_mib.hardware.fused_conv_relu`; an AVX2 CPU has no oneDNN bf16 kernel at all): compiled code fuses on
+    its own, and fp32 keeps aten's kernels, so that its numbers stay the same to the bit.
     """
 
     @staticmethod
@@ -80,7 +82,7 @@ class _FusedConvReLU(th.autograd.Function):
 
 
 def _fusable(images: th.Tensor) -> bool:
-    return images.dtype == th.bfloat16 and images.device.type == "cpu" and not th.compiler.is_compiling()
+    return images.dtype == th.bfloat16 and not th.compiler.is_compiling() and hardware.fused_conv_relu(images.device)
 
 
 class ConvEncoder(nn.Module):
@@ -104,14 +106,13 @@ class ConvEncoder(nn.Module):
             self.maps_shape = tuple(self.convs(th.zeros(1, *observation_space.shape)).shape[1:])
         n_flatten = int(np.prod(self.maps_shape))
         self.head = nn.Sequential(nn.Linear(n_flatten, feature_dim), Float32LayerNorm(feature_dim), nn.Tanh())
-        # Channels-last convolutions: measured 1.35x faster MIB updates on CPU (oneDNN), neutral elsewhere.
-        self.convs.to(memory_format=th.channels_last)  # type: ignore[call-overload]
+        self.convs.to(memory_format=hardware.image_memory_format())  # type: ignore[call-overload]
         # True in the actor's copy of SAC-AE's routing: the convs are the critic's, and no actor gradient reaches them.
         self.detach_convs = False
 
     def forward(self, image: th.Tensor) -> th.Tensor:
         # `image` is already scaled to [0, 1] by SB3's preprocess_obs.
-        image = image.contiguous(memory_format=th.channels_last)
+        image = image.contiguous(memory_format=hardware.image_memory_format())
         with th.no_grad() if self.detach_convs else contextlib.nullcontext():
             maps = self._trunk(image)
         _, norm, tanh = self.head

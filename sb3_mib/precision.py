@@ -15,6 +15,9 @@ float32 here:
   with :func:`float32`: autocast off, tensor arguments in fp32.
 
 ``"fp32"`` is the default and computes what the project computed before precision existed, bit for bit.
+``"auto"`` is ``"bf16"`` where the device runs bf16 natively (CUDA of compute capability 8.0 or more, a CPU with
+AMX-BF16 or AVX512-BF16) and ``"fp32"`` elsewhere, where bf16 is emulated and several times slower
+(:func:`sb3_mib.hardware.resolve_precision`); a model resolves it when it is built and again when it is loaded.
 """
 
 from __future__ import annotations
@@ -28,31 +31,35 @@ import torch as th
 from torch import nn
 from torch.nn import functional as F
 
-__all__ = ["PRECISIONS", "Float32LayerNorm", "autocast", "check_precision", "compute_dtype", "float32"]
+__all__ = ["PRECISIONS", "REQUESTS", "Float32LayerNorm", "autocast", "check_precision", "compute_dtype", "float32"]
 
-PRECISIONS = ("fp32", "bf16")
+PRECISIONS = ("fp32", "bf16")  # what a model computes in
+REQUESTS = ("auto", *PRECISIONS)  # what a user may ask for
 
 FunctionT = TypeVar("FunctionT", bound=Callable[..., Any])
 
 
-def check_precision(precision: str) -> str:
-    """Return ``precision`` if it is one of :data:`PRECISIONS`; otherwise raise a ``ValueError`` that says the choices."""
-    if precision not in PRECISIONS:
+def check_precision(precision: str, allow_auto: bool = True) -> str:
+    """Return ``precision`` if it is one of :data:`REQUESTS` (of :data:`PRECISIONS` without ``allow_auto``); otherwise
+    raise a ``ValueError`` that says the choices."""
+    choices = REQUESTS if allow_auto else PRECISIONS
+    if precision not in choices:
         raise ValueError(
-            f"precision must be one of {PRECISIONS}, got {precision!r}: 'fp32' (the default) or 'bf16' (convolutions "
-            "and matmuls in bfloat16 under torch.autocast; losses, parameters and optimizer states stay float32)."
+            f"precision must be one of {choices}, got {precision!r}: 'fp32' (the default), 'bf16' (convolutions and "
+            "matmuls in bfloat16 under torch.autocast; losses, parameters and optimizer states stay float32)"
+            + (" or 'auto' (bf16 where the device runs it natively, else fp32)." if allow_auto else ".")
         )
     return precision
 
 
 def compute_dtype(precision: str) -> th.dtype:
     """The dtype convolutions and matmuls run in: ``torch.bfloat16`` for ``"bf16"``, else ``torch.float32``."""
-    return th.bfloat16 if check_precision(precision) == "bf16" else th.float32
+    return th.bfloat16 if check_precision(precision, allow_auto=False) == "bf16" else th.float32
 
 
 def autocast(precision: str, device: th.device | str) -> contextlib.AbstractContextManager[Any]:
     """The context a computation runs in under ``precision`` on ``device``: bf16 autocast, or nothing for fp32."""
-    if check_precision(precision) == "fp32":
+    if check_precision(precision, allow_auto=False) == "fp32":
         return contextlib.nullcontext()
     return th.autocast(device_type=th.device(device).type, dtype=th.bfloat16)
 

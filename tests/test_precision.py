@@ -174,7 +174,7 @@ def test_bf16_trains_with_a_device_buffer_several_envs_and_saves_its_choice(tmp_
 
 
 def test_bad_precision_gets_a_clear_error(tmp_path):
-    with pytest.raises(ValueError, match=r"precision must be one of \('fp32', 'bf16'\), got 'fp16'"):
+    with pytest.raises(ValueError, match=r"precision must be one of \('auto', 'fp32', 'bf16'\), got 'fp16'"):
         build("mib", "fp16")
     with pytest.raises(ValueError, match="pass precision='fp32'"):
         SAC("MultiInputPolicy", TinyMultimodalEnv(), precision="bf16", buffer_size=100)

@@ -23,7 +23,7 @@ from stable_baselines3 import SAC as SB3SAC
 from stable_baselines3.common.logger import Logger
 from stable_baselines3.common.type_aliases import DictReplayBufferSamples, MaybeCallback
 
-from sb3_mib import compiling
+from sb3_mib import compiling, hardware
 from sb3_mib.buffers import FrameStackReplayBuffer
 from sb3_mib.precision import autocast, check_precision
 
@@ -45,8 +45,9 @@ class StepLoopSAC(SB3SAC):
         each updating the actor and the targets (see :class:`~sb3_mib.engine.sac.SharedEncoderSAC`)
     :param compile: run each gradient step as one ``torch.compile`` graph (see
         :class:`~sb3_mib.engine.sac.SharedEncoderSAC`); a dict passes ``torch.compile``'s options
-    :param precision: ``"fp32"`` or ``"bf16"``: the gradient steps, ``predict`` and so collection and evaluation run
-        under bf16 autocast (see :mod:`sb3_mib.precision`)
+    :param precision: ``"fp32"``, ``"bf16"`` (the gradient steps, ``predict`` and so collection and evaluation run
+        under bf16 autocast, see :mod:`sb3_mib.precision`) or ``"auto"`` (bf16 where the device runs it natively);
+        ``model.precision`` is the resolved one, ``model.requested_precision`` what was asked for
     :param args: :class:`stable_baselines3.SAC`'s arguments
     :param kwargs: :class:`stable_baselines3.SAC`'s arguments
     """
@@ -60,7 +61,7 @@ class StepLoopSAC(SB3SAC):
         precision: str = "fp32",
         **kwargs: Any,
     ):
-        self.precision = check_precision(precision)
+        self.precision = check_precision(precision)  # the request until _setup_model resolves it
         self.actor_update_interval = actor_update_interval
         self.initial_burst = initial_burst
         self.compile = compile
@@ -78,6 +79,28 @@ class StepLoopSAC(SB3SAC):
     def _engine_trains(self) -> bool:
         """Whether this loop's ``train()`` trains the policy (else SB3's SAC does)."""
         return True
+
+    def _resolve_precision(self) -> None:
+        """Resolve the requested precision for this machine: when the model is built, and again when it is loaded (a
+        model saved with ``"auto"`` on an AMX CPU trains in fp32 when loaded on an AVX2 one)."""
+        # A model being built or loaded from a file older than "auto" has no request yet: its precision is the request.
+        request = check_precision(self.__dict__.get("requested_precision") or self.precision)
+        if request == "auto" and not self._engine_trains:
+            precision, reason = "fp32", "precision='auto': SB3's own train() runs this policy"
+        else:
+            precision, reason = hardware.resolve_precision(request, self.device)
+        self.requested_precision, self.precision = request, precision
+        if self.verbose >= 1:
+            print(f"Using {precision} precision ({reason})")
+
+    @classmethod
+    def load(  # type: ignore[override]
+        cls: type[SelfStepLoopSAC], path: Any, env: Any = None, device: th.device | str = "auto", **kwargs: Any
+    ) -> SelfStepLoopSAC:
+        """SB3's ``load``; ``precision=`` is a new request for this machine (else the saved one is resolved anew)."""
+        if "precision" in kwargs:
+            kwargs["requested_precision"] = check_precision(kwargs["precision"])
+        return super().load(path, env=env, device=device, **kwargs)
 
     def _update(self, data: DictReplayBufferSamples, update_actor: bool, update_targets: bool) -> dict[str, th.Tensor]:
         """One gradient step on a minibatch; returns its metrics (0-d tensors on the device)."""
@@ -158,7 +181,7 @@ class StepLoopSAC(SB3SAC):
         if self._compiled_update is None:
             return self._sampled_update(data, batch_size, update_actor, update_targets)
         values, names = self._compiled_update(data, batch_size, update_actor, update_targets)
-        if self.device.type == "cuda":
+        if hardware.cuda_graphs(self.device):
             values = values.clone()  # the next CUDA-graph replay overwrites its outputs
         return dict(zip(names, values, strict=True))
 
@@ -182,7 +205,7 @@ class StepLoopSAC(SB3SAC):
         """Compile the gradient step on first use, and again when an optimizer's state was replaced (a load)."""
         if self._compiled_update is not None and all(adam.is_current() for adam in self._compiled_adams.values()):
             return
-        capturable = self.device.type == "cuda"
+        capturable = hardware.cuda_graphs(self.device)
         self._compiled_adams = {role: compiling.CompiledAdam(opt, capturable) for role, opt in self._optimizers().items()}
         self._learning_rate = th.zeros((), device=self.device)
         th._dynamo.mark_static_address(self._learning_rate)

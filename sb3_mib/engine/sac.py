@@ -42,11 +42,12 @@ from stable_baselines3.common.save_util import load_from_zip_file
 from stable_baselines3.common.type_aliases import DictReplayBufferSamples, GymEnv, Schedule, TensorDict
 from stable_baselines3.sac.policies import SACPolicy
 
+from sb3_mib import hardware
 from sb3_mib.augment import random_shift
 from sb3_mib.buffers import FrameStackReplayBuffer
 from sb3_mib.engine.loop import StepLoopSAC
 from sb3_mib.engine.policies import SharedEncoderPolicy
-from sb3_mib.precision import check_precision, compute_dtype
+from sb3_mib.precision import compute_dtype
 
 __all__ = ["SharedEncoderSAC"]
 
@@ -82,10 +83,13 @@ class SharedEncoderSAC(StepLoopSAC):
         numbers with ``torch._inductor.config.fallback_random``, which makes compiled code draw eager's random
         numbers); the first ``train()`` pays the compilation (two graphs: the steps with and without the actor's
         update). It is not saved with the model: pass ``compile=True`` to ``load`` to compile a loaded model.
-    :param precision: ``"fp32"`` (default) or ``"bf16"``: convolutions and matmuls of the gradient steps, of
-        ``predict`` and so of collection and evaluation run in bfloat16 under ``torch.autocast`` (on CPU and CUDA);
-        parameters, gradients, optimizer states, LayerNorm statistics, the TD target and every loss stay float32 (see
-        :mod:`sb3_mib.precision`). Saved with the model; ``load(path, precision="fp32")`` overrides it.
+    :param precision: ``"fp32"`` (default), ``"bf16"`` or ``"auto"``. Under bf16 the convolutions and matmuls of the
+        gradient steps, of ``predict`` and so of collection and evaluation run in bfloat16 under ``torch.autocast`` (on
+        CPU and CUDA); parameters, gradients, optimizer states, LayerNorm statistics, the TD target and every loss stay
+        float32 (see :mod:`sb3_mib.precision`). ``"auto"`` is bf16 where the device runs it natively (CUDA of compute
+        capability 8.0 or more, a CPU with AMX-BF16 or AVX512-BF16) and fp32 elsewhere, resolved when the model is built
+        and again when it is loaded; an explicit ``"bf16"`` where it is only emulated warns once. ``model.precision``
+        is the resolved value; both are saved with the model; ``load(path, precision="fp32")`` overrides them.
     :param target_update_interval: update the target networks every this many gradient steps. Default: 2 (the
         paper's) with the engine's policies, whose ``train()`` counts gradient steps across calls; 1 (SB3's) with
         other policies, since SB3's ``train()`` counts within each call, where any interval acts as 1 at
@@ -228,7 +232,7 @@ class SharedEncoderSAC(StepLoopSAC):
         self.replay_buffer_kwargs = {"frame_stack": int(frame_stacks[0]), **self.replay_buffer_kwargs}
 
     def _setup_model(self) -> None:
-        check_precision(self.precision)  # again: load(path, precision=...) sets it without __init__
+        self._resolve_precision()  # again on load: the loading machine's "auto"
         if self.precision != "fp32" and not self._engine_trains:
             raise ValueError(
                 f"precision={self.precision!r} runs {type(self).__name__}'s own gradient step in bf16, which trains "
@@ -314,7 +318,7 @@ class SharedEncoderSAC(StepLoopSAC):
             if not isinstance(spaces_[key], spaces.Box):  # one-hot encodings: SB3's own
                 inputs[key] = preprocess_obs(value, spaces_[key], self.policy.normalize_images)
             elif key in self._scaled_keys:
-                image = value.contiguous(memory_format=th.channels_last).to(image_dtype, copy=True)
+                image = value.contiguous(memory_format=hardware.image_memory_format()).to(image_dtype, copy=True)
                 # fp32: SB3's x / 255 to the bit; bf16: a multiply, as exact once rounded to bf16 and twice as fast
                 inputs[key] = image.div_(255.0) if image_dtype == th.float32 else image.mul_(1.0 / 255.0)
             else:
