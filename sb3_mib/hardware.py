@@ -45,7 +45,7 @@ __all__ = [
 
 # Measured slowdowns of an emulated-bf16 MIB update against fp32, at the paper's size (batch 128, 9x84x84 + 20):
 # the warning quotes them (see the README's "Precision and speed").
-EMULATED_BF16_SLOWDOWN = {"AVX2": "13x on a 2-core AMD EPYC (AVX2)", "AVX512": "2.4x on a 2-core Xeon Skylake (AVX-512)"}
+EMULATED_BF16_SLOWDOWN = {"AVX2": "13x on a 2-core AMD EPYC (AVX2)", "AVX512": "2.5x on a 2-core Xeon Skylake (AVX-512)"}
 
 # oneDNN's ONEDNN_MAX_CPU_ISA values below which it has no native bf16 instructions (its docs' ISA order).
 _ISAS_WITHOUT_NATIVE_BF16 = frozenset({"SSE41", "AVX", "AVX2", "AVX2_VNNI", "AVX2_VNNI_2", "AVX512_CORE", "AVX512_CORE_VNNI"})

@@ -93,7 +93,7 @@ def measure_update_rates(
     import torch as th
     from stable_baselines3.common.buffers import DictReplayBuffer
 
-    from sb3_mib import SAC
+    from sb3_mib.mib import SAC
 
     rng = np.random.default_rng(0)
     env = _PaperShapedEnv()

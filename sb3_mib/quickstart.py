@@ -32,8 +32,12 @@ from collections.abc import Sequence
 from pathlib import Path
 
 DEFAULT_ENV = "sb3_mib/HurdleCheetahRun-v0"
+IMAGE_SIZE = 32
+BATCH_SIZE = 32
+N_TIMESTEPS = 3600
+EVAL_EPISODES = 5  # per condition of the final evaluation, and of the random policy's reference line
 # Episodes of each evaluation during training (the curve's points): with 2, one point moved by 25 either way.
-TRAINING_EVAL_EPISODES = 5
+TRAINING_EVAL_EPISODES = 4
 POLICY_KWARGS = (
     "dict(net_arch=[256, 256], projection_hidden_dim=256, "
     "features_extractor_kwargs=dict(vector_hidden_dim=256, fusion_hidden_dim=256))"
@@ -47,7 +51,7 @@ def commands(
     seeds: Sequence[int],
     eval_episodes: int,
     env_kwargs: Sequence[str] = (),
-    precision: str = "bf16",
+    precision: str = "auto",
 ) -> list[list[str]]:
     """The module invocations the quickstart runs: one training per seed, the evaluation, the plot.
 
@@ -57,14 +61,14 @@ def commands(
     :param seeds: training seeds (two or more give the plot a confidence band).
     :param eval_episodes: episodes per condition in the evaluation.
     :param env_kwargs: extra ``key:value`` env options (rl-zoo3 syntax), after the quickstart's own.
-    :param precision: ``"bf16"`` or ``"fp32"`` (see :mod:`sb3_mib.precision`).
+    :param precision: ``"auto"``, ``"bf16"`` or ``"fp32"`` (see :mod:`sb3_mib.precision`).
     :return: ``[module, *args]`` lists.
     """
     train = [
         "sb3_mib.train", "--algo", "mib_sac", "--env", env_id, "-n", str(n_timesteps), "--progress",
         "-f", str(folder), "--eval-freq", str(max(n_timesteps // 4, 1)), "--eval-episodes", str(TRAINING_EVAL_EPISODES),
-        "--env-kwargs", "image_size:48", "render_quality:'fast'", *env_kwargs,
-        "-params", "batch_size:64", "learning_starts:500", "buffer_size:10000", f"policy_kwargs:{POLICY_KWARGS}",
+        "--env-kwargs", f"image_size:{IMAGE_SIZE}", "render_quality:'fast'", *env_kwargs,
+        "-params", f"batch_size:{BATCH_SIZE}", "learning_starts:500", "buffer_size:10000", f"policy_kwargs:{POLICY_KWARGS}",
         f"precision:{precision!r}",
     ]  # fmt: skip
     runs = [[*train, "--seed", str(seed)] for seed in seeds]
@@ -86,12 +90,18 @@ def main(argv: Sequence[str] | None = None) -> None:
     """
     parser = argparse.ArgumentParser(prog="python -m sb3_mib.quickstart", description=__doc__.split("\n\n")[0])
     parser.add_argument("--env", default=DEFAULT_ENV, help=f"task id ({DEFAULT_ENV})")
-    parser.add_argument("-n", "--n-timesteps", type=int, default=5000, help="training budget in AGENT steps (5000)")
+    parser.add_argument(
+        "-n", "--n-timesteps", type=int, default=N_TIMESTEPS, help=f"training budget in AGENT steps ({N_TIMESTEPS})"
+    )
     parser.add_argument("--seeds", type=int, nargs="+", default=[0], help="training seeds (two or more: a CI band)")
-    parser.add_argument("--eval-episodes", type=int, default=10, help="evaluation episodes per condition (10)")
+    parser.add_argument(
+        "--eval-episodes", type=int, default=EVAL_EPISODES, help=f"evaluation episodes per condition ({EVAL_EPISODES})"
+    )
     parser.add_argument("-f", "--folder", type=Path, default=Path("quickstart"), help="output folder (quickstart/)")
     parser.add_argument("--env-kwargs", nargs="+", default=[], help="more env options, rl-zoo3 syntax (image_size:64)")
-    parser.add_argument("--precision", choices=["bf16", "fp32"], default="bf16", help="training precision (bf16)")
+    parser.add_argument(
+        "--precision", choices=["auto", "bf16", "fp32"], default="auto", help="training precision (auto: bf16 where native)"
+    )
     args = parser.parse_args(argv)
 
     from sb3_mib import evaluate, plots, train

@@ -121,3 +121,25 @@ def test_plots_never_import_the_grid_and_statistics_need_only_numpy():
     imported = {alias.name for node in ast.walk(statistics) if isinstance(node, ast.Import) for alias in node.names}
     imported |= {node.module for node in ast.walk(statistics) if isinstance(node, ast.ImportFrom) and node.module}
     assert imported <= {"__future__", "math", "collections.abc", "typing", "numpy"}
+
+
+# What inspects the hardware (CPU flags, oneDNN's bf16 support, CUDA devices and their properties, TF32 switches).
+HARDWARE_QUERIES = (
+    "get_cpu_capability", "get_capabilities", "_is_mkldnn_bf16_supported", "_is_avx", "_is_amx", "cuda.is_available",
+    "get_device_capability", "get_device_name", "is_bf16_supported", "allow_tf32",
+)  # fmt: skip
+# envs/rendering.py asks whether an NVIDIA driver is there (to warn about a software renderer) without importing torch:
+# the env side imports nothing of the algorithm's.
+HARDWARE_EXEMPT = {"sb3_mib/hardware.py", "sb3_mib/envs/rendering.py"}
+
+
+def test_only_the_capability_probe_inspects_the_hardware():
+    root = PACKAGE.parent
+    offenders = [
+        f"{path.relative_to(root)}: {query}"
+        for path in sorted([*PACKAGE.rglob("*.py"), *(root / "benchmarks").glob("*.py")])
+        if str(path.relative_to(root)) not in HARDWARE_EXEMPT
+        for query in HARDWARE_QUERIES
+        if query in path.read_text()
+    ]
+    assert not offenders, "ask sb3_mib.hardware instead: " + ", ".join(offenders)

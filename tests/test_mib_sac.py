@@ -333,3 +333,17 @@ def test_the_first_train_is_sac_aes_burst(name, tmp_path):
     plain = filled(make(name, TinyMultimodalEnv(), initial_burst=False, **kwargs))
     plain.train(gradient_steps=1, batch_size=BATCH)
     assert plain._n_updates == 1
+
+
+def test_the_initial_burst_reports_its_progress_under_a_progress_bar(capsys):
+    """SB3's bar counts environment steps and stands still through the burst: the burst prints its own tenths."""
+    model = SAC(
+        "MIBPolicy", TinyMultimodalEnv(), policy_kwargs=copy.deepcopy(TINY_POLICY_KWARGS), learning_starts=20,
+        batch_size=BATCH, buffer_size=100, seed=0,
+    )  # fmt: skip
+    model.learn(22, progress_bar=True)
+    printed = capsys.readouterr().out
+    assert "Initial updates (SAC-AE's first train()): 20 gradient steps at environment step 21" in printed
+    assert [f"{done}/20" in printed for done in (2, 10, 20)] == [True, True, True]
+    model.learn(2, reset_num_timesteps=False)  # no burst again, and nothing without a bar
+    assert "Initial updates" not in capsys.readouterr().out

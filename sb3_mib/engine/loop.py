@@ -13,6 +13,7 @@ checkpoint instead of training on. Under ``precision="bf16"`` the steps and ``pr
 
 from __future__ import annotations
 
+import time
 from collections import defaultdict
 from collections.abc import Callable, Sequence
 from typing import Any, TypeVar
@@ -73,6 +74,7 @@ class StepLoopSAC(SB3SAC):
         self._metric_counts: dict[str, int] = {}
         self._metrics_since = 0  # the first gradient step the pending sums hold
         self._in_train = False
+        self._report_burst = False  # learn(progress_bar=True): the initial burst reports its progress
         super().__init__(*args, **kwargs)
 
     @property
@@ -140,13 +142,32 @@ class StepLoopSAC(SB3SAC):
         if burst:
             gradient_steps = max(gradient_steps, self.learning_starts)
         metrics = self._begin_train()
+        report = self._burst_reporter(gradient_steps) if burst and self._report_burst else None
         for gradient_step in range(gradient_steps):
             step = self._n_updates + gradient_step
             update_actor = burst or step % self.actor_update_interval == 0
             update_targets = burst or step % self.target_update_interval == 0
             for name, value in self._gradient_step(batch_size, update_actor, update_targets).items():
                 metrics[name].append(value)
+            if report is not None:
+                report(gradient_step + 1)
         self._end_train(gradient_steps, metrics)
+
+    def _burst_reporter(self, total: int) -> Callable[[int], None]:
+        """A line at every tenth of the initial burst: SB3's progress bar counts environment steps, and stands still
+        through these ``learning_starts`` updates (minutes at paper size on a CPU). Lines, not a second bar: SB3's
+        rich bar holds the terminal's only live display."""
+        start, marks = time.perf_counter(), {max(total * tenth // 10, 1) for tenth in range(1, 11)}
+        print(f"Initial updates (SAC-AE's first train()): {total} gradient steps at environment step {self.num_timesteps}",
+              flush=True)  # fmt: skip
+
+        def report(done: int) -> None:
+            if done in marks:
+                elapsed = time.perf_counter() - start
+                left = elapsed / done * (total - done)
+                print(f"Initial updates: {done}/{total} ({elapsed:.0f} s, about {left:.0f} s left)", flush=True)
+
+        return report
 
     def _begin_train(self) -> dict[str, list[th.Tensor]]:
         """Training mode and SB3's learning-rate schedule (actor, critic, temperature); returns the metric store."""
@@ -268,6 +289,7 @@ class StepLoopSAC(SB3SAC):
         reset_num_timesteps: bool = True,
         progress_bar: bool = False,
     ) -> SelfStepLoopSAC:
+        self._report_burst = progress_bar
         return super().learn(
             total_timesteps=total_timesteps,
             callback=callback,
@@ -303,7 +325,7 @@ class StepLoopSAC(SB3SAC):
         super().save(path, exclude=exclude, include=include)
 
     def _excluded_save_params(self) -> list[str]:
-        metrics = ["_metric_sums", "_metric_counts", "_metrics_since", "_in_train"]
+        metrics = ["_metric_sums", "_metric_counts", "_metrics_since", "_in_train", "_report_burst"]
         # compile is a choice of this process (SAC.load(path, compile=True)), not a property of the weights.
         compiled = ["compile", "_compiled_update", "_compiled_adams", "_learning_rate"]
         return [*super()._excluded_save_params(), *metrics, *compiled]

@@ -1,0 +1,183 @@
+"""The capability probe (sb3_mib.hardware) and what follows from it, on every kind of machine.
+
+The probe is patched to each kind of CPU (AVX2 only, AVX-512 without bf16, AVX512-BF16, AMX) and CUDA device, so that
+any machine tests every branch: what ``precision="auto"`` resolves to, the warning for emulated bf16, and whether the
+fused conv+ReLU kernel runs. The real probe is checked against torch's own answers, and ``ONEDNN_MAX_CPU_ISA=AVX2``
+turns this machine into an AVX2 one for real, in a subprocess.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import os
+import subprocess
+import sys
+import warnings
+
+import pytest
+import torch as th
+from conftest import NoisyImageEnv, tiny_policy_kwargs
+from torch.nn import functional as F
+
+from sb3_mib import SAC, encoders, hardware, info
+from sb3_mib.hardware import CPUCapability, CUDACapability
+
+AVX2 = CPUCapability(
+    name="AMD EPYC (patched)", isa="AVX2", avx2=True, avx512=False, avx512_bf16=False, amx_bf16=False,
+    onednn_max_isa=None, onednn_bf16=False, physical_cores=2,
+)  # fmt: skip
+AVX512 = dataclasses.replace(AVX2, name="Xeon Skylake (patched)", isa="AVX512", avx512=True, onednn_bf16=True)
+AVX512_BF16 = dataclasses.replace(AVX512, name="EPYC Zen 4 (patched)", avx512_bf16=True)
+AMX = dataclasses.replace(AVX512_BF16, name="Xeon Sapphire Rapids (patched)", amx_bf16=True)
+T4, H100 = CUDACapability("Tesla T4", (7, 5)), CUDACapability("NVIDIA H100", (9, 0))
+
+
+@pytest.fixture
+def machine(monkeypatch):
+    """``machine(cpu, cuda=None)`` makes the probe answer as that machine for the rest of the test."""
+
+    def become(cpu: CPUCapability, cuda: CUDACapability | None = None) -> None:
+        monkeypatch.setattr(hardware, "cpu", lambda: cpu)
+        monkeypatch.setattr(hardware, "cuda", lambda index=0: cuda)
+        monkeypatch.setattr(hardware, "_warned_emulated", set())
+
+    return become
+
+
+def tiny_mib(precision: str, **overrides):
+    return SAC(
+        "MIBPolicy", NoisyImageEnv(), policy_kwargs=tiny_policy_kwargs("mib"), learning_starts=32, batch_size=16,
+        buffer_size=200, initial_burst=False, seed=0, precision=precision, **overrides,
+    )  # fmt: skip
+
+
+@pytest.mark.parametrize(("cpu", "expected"), [(AVX2, "fp32"), (AVX512, "fp32"), (AVX512_BF16, "bf16"), (AMX, "bf16")])
+def test_auto_is_bf16_exactly_where_the_cpu_runs_it_natively(machine, cpu, expected):
+    machine(cpu)
+    precision, reason = hardware.resolve_precision("auto", "cpu")
+    assert precision == expected
+    assert cpu.name in reason and ("no native" in reason) == (expected == "fp32")
+    assert hardware.fused_conv_relu("cpu") == (expected == "bf16")
+
+
+@pytest.mark.parametrize(("gpu", "expected"), [(T4, "fp32"), (H100, "bf16")])
+def test_auto_on_cuda_follows_the_compute_capability(machine, gpu, expected):
+    machine(AVX2, gpu)
+    assert hardware.resolve_precision("auto", "cuda")[0] == expected
+    assert hardware.default_device() == "cuda" and hardware.cuda_graphs("cuda") and not hardware.cuda_graphs("cpu")
+    assert hardware.compile_options("cuda")["mode"] == "reduce-overhead" and hardware.compile_options("cpu")["mode"] is None
+    assert not hardware.fused_conv_relu("cuda")
+
+
+@pytest.mark.parametrize(("cpu", "slowdown"), [(AVX2, "13x"), (AVX512, "2.5x")])
+def test_explicit_bf16_where_it_is_emulated_warns_once_with_the_measured_factor_and_the_fix(machine, cpu, slowdown):
+    machine(cpu)
+    with pytest.warns(UserWarning, match=rf"emulated.*{slowdown}.*precision='auto'.*precision='fp32'"):
+        assert hardware.resolve_precision("bf16", "cpu")[0] == "bf16"
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # once per process: a second model says nothing
+        assert hardware.resolve_precision("bf16", "cpu")[0] == "bf16"
+
+
+def test_explicit_bf16_where_it_is_native_says_nothing(machine):
+    machine(AMX)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        assert hardware.resolve_precision("bf16", "cpu")[0] == "bf16"
+        assert hardware.resolve_precision("fp32", "cpu")[0] == "fp32"
+
+
+def test_a_model_resolves_auto_when_built_and_again_on_the_loading_machine(machine, tmp_path):
+    machine(AMX)
+    model = tiny_mib("auto")
+    assert (model.precision, model.requested_precision) == ("bf16", "auto")
+    model.save(tmp_path / "model")
+    machine(AVX2)
+    assert SAC("MIBPolicy", NoisyImageEnv(), policy_kwargs=tiny_policy_kwargs("mib"), precision="auto").precision == "fp32"
+    loaded = SAC.load(tmp_path / "model")
+    assert (loaded.precision, loaded.requested_precision) == ("fp32", "auto")
+    with pytest.warns(UserWarning, match="emulated"):
+        assert SAC.load(tmp_path / "model", precision="bf16").precision == "bf16"  # an explicit request wins
+    machine(AMX)
+    assert SAC.load(tmp_path / "model").precision == "bf16"
+    assert SAC.load(tmp_path / "model", precision="fp32").requested_precision == "fp32"
+
+
+def test_auto_with_sb3_policies_is_fp32(machine):
+    machine(AMX)
+    assert SAC("MlpPolicy", "Pendulum-v1", precision="auto", buffer_size=100).precision == "fp32"
+
+
+def _unfused(calls: list[int], images, weight, bias, stride):
+    calls.append(1)
+    return F.relu(F.conv2d(images, weight, bias, stride))
+
+
+def test_an_avx2_machine_trains_in_bf16_on_aten_kernels_and_an_amx_one_takes_the_fused_kernel(machine, monkeypatch):
+    calls: list[int] = []
+    # The fused kernel is replaced by its unfused equivalent, so that this runs on any CPU; what counts is who calls it.
+    monkeypatch.setattr(encoders._FusedConvReLU, "apply", functools.partial(_unfused, calls))
+    machine(AVX2)
+    with pytest.warns(UserWarning, match="emulated"):
+        model = tiny_mib("bf16")
+    model.learn(48)
+    assert model.precision == "bf16" and calls == []
+    assert all(th.isfinite(p).all() for p in model.policy.parameters())
+    machine(AMX)
+    model = tiny_mib("auto")
+    model.learn(40)
+    assert model.precision == "bf16" and calls
+
+
+def test_the_probe_agrees_with_torch_on_this_machine():
+    cpu = hardware.cpu()
+    assert cpu.isa == th.backends.cpu.get_cpu_capability()
+    assert cpu.onednn_bf16 == bool(th.ops.mkldnn._is_mkldnn_bf16_supported())
+    flags = th.cpu.get_capabilities() if hasattr(th.cpu, "get_capabilities") else None
+    if flags is not None and cpu.onednn_max_isa is None:
+        assert cpu.avx2 == flags["avx2"] and cpu.amx_bf16 == flags["amx_bf16"] and cpu.avx512_bf16 == flags["avx512_bf16"]
+    assert cpu.native_bf16 <= cpu.onednn_bf16  # native bf16 is oneDNN bf16 that is not emulated
+    assert (hardware.cuda() is not None) == th.cuda.is_available()
+
+
+def test_onednn_isa_cap_makes_this_machine_an_avx2_one_and_bf16_still_runs():
+    script = (
+        "import torch as th\n"
+        "from gymnasium import spaces\n"
+        "from sb3_mib import hardware\n"
+        "from sb3_mib.encoders import ConvEncoder\n"
+        "cpu = hardware.cpu()\n"
+        "encoder = ConvEncoder(spaces.Box(0, 255, (3, 24, 24), 'uint8'), feature_dim=8, num_filters=4)\n"
+        "with th.autocast('cpu', dtype=th.bfloat16):\n"
+        "    encoder(th.rand(2, 3, 24, 24, dtype=th.bfloat16)).sum().backward()\n"
+        "print(cpu.native_bf16, cpu.onednn_bf16, cpu.avx512, hardware.resolve_precision('auto', 'cpu')[0])\n"
+    )
+    environment = {**os.environ, "ONEDNN_MAX_CPU_ISA": "AVX2"}
+    result = subprocess.run([sys.executable, "-c", script], env=environment, capture_output=True, text=True, timeout=120)
+    assert result.returncode == 0, result.stderr[-2000:]
+    assert result.stdout.split() == ["False", "False", "False", "fp32"]
+
+
+def test_system_info_reports_versions_capabilities_gl_and_auto(capsys):
+    report = info.main([])
+    printed = capsys.readouterr().out
+    for name in ("sb3-mib", "PyTorch", "Stable-Baselines3", "Gymnasium", "rl-zoo3", "MuJoCo", "dm_control"):
+        assert f"- {name}: " in printed and report["versions"][name]
+    for line in ("- CPU: ", "AVX2 ", "AMX-BF16 ", "- Cores: ", "torch threads", "- CUDA: ", "- MuJoCo GL backend: "):
+        assert line in printed, line
+    assert f"- precision='auto' resolves to: {report['auto_precision']} " in printed
+    assert report["auto_precision"] == hardware.resolve_precision("auto", hardware.default_device())[0]
+    assert report["cpu"]["torch_threads"] == th.get_num_threads()
+
+
+def test_system_info_speed_measures_each_precision_and_checks_auto(monkeypatch, capsys):
+    # The real measurement, at a tiny batch and budget (the command's own is a paper-size batch for about 4 s each).
+    monkeypatch.setattr(info, "measure_update_rates", functools.partial(info.measure_update_rates, batch_size=4, seconds=0.05))
+    report = info.main(["--speed"])
+    printed = capsys.readouterr().out
+    for precision in ("fp32", "bf16"):
+        rate = report["update_rates"][precision]
+        assert rate["steps_per_second"] > 0 and rate["timed_steps"] >= 1
+        assert f"- MIB update, paper size, {precision}: " in printed
+    assert "- bf16 / fp32: " in printed and ("'auto' agrees" in printed or "'auto' DISAGREES" in printed)
