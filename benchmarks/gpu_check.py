@@ -93,10 +93,11 @@ class StopAfter(BaseCallback):
         return time.monotonic() < self.deadline
 
 
-def train(out: Path, agent_steps: int, n_envs: int, seconds: float, smoke: bool = False, precision: str = "fp32") -> None:
+def train(out: Path, agent_steps: int, n_envs: int, seconds: float, smoke: bool = False, precision: str = "auto") -> None:
     """The fast-path MIB run: compiled, n_envs envs in subprocesses, one gradient step per transition, for
     ``agent_steps`` or ``seconds``, whichever ends first (``smoke``: eager, 100 random steps, small images, so that
-    a CPU gets through it), in ``precision``: ``fp32``, ``tf32`` (fp32 with TF32 matmuls and convolutions) or ``bf16``."""
+    a CPU gets through it), in ``precision``: ``fp32``, ``tf32`` (fp32 with TF32 matmuls and convolutions), ``bf16`` or
+    ``auto`` (bf16 where the device runs it natively: :func:`sb3_mib.hardware.resolve_precision`)."""
     import numpy as np
     from stable_baselines3.common.callbacks import CallbackList, EvalCallback
     from stable_baselines3.common.env_util import make_vec_env
@@ -108,7 +109,7 @@ def train(out: Path, agent_steps: int, n_envs: int, seconds: float, smoke: bool 
     eval_env = make_vec_env("sb3_mib/HurdleWalkerWalk-v0", n_envs=1, seed=1000, env_kwargs=env_kwargs)
     settings = {"compile": False, "learning_starts": 100, "batch_size": 32} if smoke else {"compile": True}
     hardware.set_tf32(precision == "tf32")
-    settings["precision"] = "bf16" if precision == "bf16" else "fp32"
+    settings["precision"] = "fp32" if precision == "tf32" else precision
     model = sb3_mib.SAC("MIBPolicy", env, gradient_steps=-1, seed=0, **settings)
     model.set_logger(configure(str(out / "train_log"), ["csv"]))
     evaluate = EvalCallback(
@@ -249,7 +250,7 @@ def main() -> None:
         "--smoke", action="store_true", help="without CUDA, every step shrunk: checks this script, measures nothing"
     )
     parser.add_argument("--train-only", action="store_true", help=argparse.SUPPRESS)  # the training step's subprocess
-    parser.add_argument("--precision", default="fp32", help=argparse.SUPPRESS)  # the training step's precision
+    parser.add_argument("--precision", default="auto", help=argparse.SUPPRESS)  # the training step's precision
     args = parser.parse_args()
     if hardware.cuda() is None and not args.smoke:
         print(f"gpu_check: no CUDA device here (torch {th.__version__}, CUDA {th.version.cuda}): nothing to check.")

@@ -7,10 +7,11 @@ frame-once replay buffer (on the GPU when it fits), one gradient step per collec
 ``learning_starts`` and a warm-up (which holds the compilation); then the variants take turns, ``--rounds`` times, at
 training for a fixed number of agent steps, and each keeps its median rate.
 
-Variants: {eager, compiled} x {n_envs 1, n_envs 8 in SubprocVecEnv} x ``--precision`` (fp32 by default; ``--precision
-fp32 bf16`` puts bf16 beside it, issue 16). From each rate the benchmark projects the
-minutes one paper run of each task would take (its environment steps over the action repeat, at the measured
-rate of Hurdle Walker Walk: the other tasks' envs cost about the same on a CPU renderer, less on a GPU).
+Variants: {eager, compiled} x {n_envs 1, n_envs 8 in SubprocVecEnv} x ``--precision`` (``auto`` by default: bf16
+where the device runs it natively, else fp32; ``--precision fp32 bf16`` puts both side by side, issue 16). From each
+rate the benchmark projects the minutes one paper run of each task would take (its environment steps over the
+action repeat, at the measured rate of Hurdle Walker Walk: the other tasks' envs cost about the same on a CPU
+renderer, less on a GPU).
 
 Profiles: ``cpu-small`` (a short window, a 5K buffer: the CPU figures) and ``paper`` (the GPU's: 1000 random
 steps, a 100K buffer, 1200 timed agent steps per variant).
@@ -93,7 +94,9 @@ def main() -> None:
     parser.add_argument("--env", default="HurdleWalkerWalk-v0", help="the task timed (registered as sb3_mib/<env>)")
     parser.add_argument("--n-envs", type=int, nargs="+", default=[1, 8])
     parser.add_argument("--modes", nargs="+", choices=["eager", "compiled"], default=["eager", "compiled"])
-    parser.add_argument("--precision", nargs="+", choices=["fp32", "bf16"], default=["fp32"], help="precisions (fp32)")
+    parser.add_argument(
+        "--precision", nargs="+", choices=["auto", "fp32", "bf16"], default=["auto"], help="precisions (auto: this device's)"
+    )
     parser.add_argument("--device", default="auto")
     parser.add_argument("--rounds", type=int, default=3, help="timed windows per variant, alternating; the median is kept")
     parser.add_argument("--seed", type=int, default=0)
@@ -101,6 +104,8 @@ def main() -> None:
     args = parser.parse_args()
     device = hardware.default_device() if args.device == "auto" else args.device
     profile = PROFILES[args.profile]
+    # "auto" is measured as what it resolves to here (bf16 where the device runs it natively), and named so.
+    args.precision = list(dict.fromkeys(hardware.resolve_precision(p, device)[0] for p in args.precision))
 
     models, results = {}, {}
     for precision in args.precision:

@@ -239,7 +239,7 @@ def main() -> None:
     parser.add_argument("--compile", action="store_true", help="eager against compile=True, per contender")
     parser.add_argument("--actor-pass", action="store_true", help="SAC-AE's order against the previous one (issue 17)")
     parser.add_argument("--methods", default=",".join(COMPILE_METHODS), help="contenders of --compile and --precision")
-    parser.add_argument("--precision", nargs="+", choices=["fp32", "bf16"], default=None, help="precisions to compare")
+    parser.add_argument("--precision", nargs="+", choices=["auto", "fp32", "bf16"], default=None, help="precisions to compare")
     parser.add_argument("--tf32", choices=["default", "on", "off"], default="default", help="TF32 matmuls and convs on CUDA")
     parser.add_argument("--output", type=Path, default=None, help="JSON results (default: benchmarks/results/...)")
     args = parser.parse_args()
@@ -248,6 +248,8 @@ def main() -> None:
     if args.threads:
         th.set_num_threads(args.threads)
     device = hardware.default_device() if args.device == "auto" else args.device
+    if args.precision:  # "auto" is measured as what it resolves to here, and named so
+        args.precision = list(dict.fromkeys(hardware.resolve_precision(p, device)[0] for p in args.precision))
     results_dir = Path(__file__).parent / "results"
     report = {
         "benchmark": "update_throughput" + ("_precision" if args.precision else "") + ("_compile" if args.compile else ""),

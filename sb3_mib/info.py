@@ -106,10 +106,12 @@ def measure_update_rates(
                 learning_starts=0, initial_burst=False, precision=precision, seed=0, device=device,
             )  # fmt: skip
         model._setup_learn(1)  # SB3's logger, which train() writes to
+        buffer = model.replay_buffer
+        assert isinstance(buffer, DictReplayBuffer)
         for _ in range(batch_size * 2):
-            image = rng.integers(0, 256, (1, *env.observation_space["image"].shape), np.uint8)
+            image = rng.integers(0, 256, (1, 9, 84, 84)).astype(np.uint8)
             observation = {"image": image, "proprio": rng.standard_normal((1, 20)).astype(np.float32)}
-            model.replay_buffer.add(observation, observation, rng.uniform(-1, 1, (1, 6)), np.zeros(1), np.zeros(1), [{}])
+            buffer.add(observation, observation, rng.uniform(-1, 1, (1, 6)), np.zeros(1), np.zeros(1), [{}])  # type: ignore[arg-type]
         durations: list[float] = []
         while sum(durations[1:]) < seconds and len(durations) < 50:
             start = time.perf_counter()

@@ -34,7 +34,7 @@ from pathlib import Path
 DEFAULT_ENV = "sb3_mib/HurdleCheetahRun-v0"
 IMAGE_SIZE = 32
 BATCH_SIZE = 32
-N_TIMESTEPS = 3600
+N_TIMESTEPS = 3000
 EVAL_EPISODES = 5  # per condition of the final evaluation, and of the random policy's reference line
 # Episodes of each evaluation during training (the curve's points): with 2, one point moved by 25 either way.
 TRAINING_EVAL_EPISODES = 4

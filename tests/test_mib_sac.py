@@ -347,3 +347,14 @@ def test_the_initial_burst_reports_its_progress_under_a_progress_bar(capsys):
     assert [f"{done}/20" in printed for done in (2, 10, 20)] == [True, True, True]
     model.learn(2, reset_num_timesteps=False)  # no burst again, and nothing without a bar
     assert "Initial updates" not in capsys.readouterr().out
+
+
+def test_rl_zoos_progress_bar_callback_also_gets_the_burst_reported(capsys):
+    from stable_baselines3.common.callbacks import ProgressBarCallback
+
+    model = SAC(
+        "MIBPolicy", TinyMultimodalEnv(), policy_kwargs=copy.deepcopy(TINY_POLICY_KWARGS), learning_starts=10,
+        batch_size=BATCH, buffer_size=100, seed=0,
+    )  # fmt: skip
+    model.learn(12, callback=[ProgressBarCallback()])  # as rl-zoo3's --progress passes it
+    assert "Initial updates: 10/10" in capsys.readouterr().out

@@ -245,9 +245,11 @@ def test_quickstart_pipeline_at_a_tiny_scale(tmp_path: Path, capsys: pytest.Capt
     out = capsys.readouterr().out
     assert "$ python -m sb3_mib.train --algo mib_sac" in out and "| mib_sac | 1 |" in out
     assert (folder / "mib_sac" / f"{env_dir}_1" / f"{env_dir}.zip").is_file()
-    from sb3_mib import SAC
+    from sb3_mib import SAC, hardware
 
-    assert SAC.load(folder / "mib_sac" / f"{env_dir}_1" / f"{env_dir}.zip").precision == "bf16"  # through -params
+    loaded = SAC.load(folder / "mib_sac" / f"{env_dir}_1" / f"{env_dir}.zip")
+    assert loaded.requested_precision == "auto"  # through -params, and resolved for this machine:
+    assert loaded.precision == hardware.resolve_precision("auto", "cpu")[0]
     assert (folder / "evaluation" / "evaluation.md").is_file()
     assert (folder / "learning_curve.png").read_bytes()[:4] == b"\x89PNG"
     # The curve's reference line: a random policy on the run's own env options (32x32, 10-step episodes).

@@ -21,6 +21,7 @@ from typing import Any, TypeVar
 import numpy as np
 import torch as th
 from stable_baselines3 import SAC as SB3SAC
+from stable_baselines3.common.callbacks import CallbackList, ProgressBarCallback
 from stable_baselines3.common.logger import Logger
 from stable_baselines3.common.type_aliases import DictReplayBufferSamples, MaybeCallback
 
@@ -36,6 +37,15 @@ class NonFiniteMetricError(FloatingPointError):
 
 
 SelfStepLoopSAC = TypeVar("SelfStepLoopSAC", bound="StepLoopSAC")
+
+
+def _has_progress_bar(callback: MaybeCallback) -> bool:
+    """Whether ``learn``'s callbacks hold SB3's progress bar (rl-zoo3's ``--progress`` adds one this way)."""
+    if isinstance(callback, CallbackList):
+        return _has_progress_bar(callback.callbacks)
+    if isinstance(callback, list):
+        return any(_has_progress_bar(item) for item in callback)
+    return isinstance(callback, ProgressBarCallback)
 
 
 class StepLoopSAC(SB3SAC):
@@ -289,7 +299,7 @@ class StepLoopSAC(SB3SAC):
         reset_num_timesteps: bool = True,
         progress_bar: bool = False,
     ) -> SelfStepLoopSAC:
-        self._report_burst = progress_bar
+        self._report_burst = progress_bar or self.verbose >= 1 or _has_progress_bar(callback)
         return super().learn(
             total_timesteps=total_timesteps,
             callback=callback,
