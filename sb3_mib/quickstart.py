@@ -14,12 +14,13 @@ that has not yet learned to get past the first hurdles lies on the floor for the
 random policy (four runs ended at 56.6, 54.8, 99.6 and 32.7, random 33.3).
 
 The scale-down from the paper, stated because results at this size say nothing about the paper's numbers:
-5000 agent steps (20K environment steps at the action repeat of 4, against the paper's 1M), 48x48 images instead
-of 84x84, fast rendering, batch 64, 256-unit hidden layers instead of 1024, 500 random steps instead of 1000, and
-bf16 mixed precision (:mod:`sb3_mib.precision`; ``--precision fp32`` for the paper's). The MIB model itself
-(encoders, stochastic bottleneck, InfoNCE with the bilinear score) is the paper's. Measured on our 2-core CPU,
-seeds 0, 1 and 2: 299-335 s of training each, final clean returns (10 episodes) 68.4, 44.5 and 47.9 against a
-random policy's 12.0; see the README.
+3000 agent steps (12K environment steps at the action repeat of 4, against the paper's 1M), 32x32 images instead
+of 84x84, fast rendering, batch 32, 256-unit hidden layers instead of 1024, 500 random steps instead of 1000,
+4-episode training evaluations and a 5-episode final one per condition, and ``precision="auto"`` (bf16 where the CPU
+or GPU runs it natively, fp32 elsewhere: :mod:`sb3_mib.hardware`). The MIB model itself (encoders, stochastic
+bottleneck, InfoNCE with the bilinear score) is the paper's. The size is set by the slowest CPU we measured, a 2-core
+Xeon Skylake without bf16, where an fp32 update at 48x48 and batch 64 takes 200 ms (71 ms at 32x32 and batch 32);
+the whole command must end within 8 minutes there, as on an AVX2 or an AMX CPU. Measured figures: see the README.
 """
 
 from __future__ import annotations

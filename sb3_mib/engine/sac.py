@@ -76,7 +76,9 @@ class SharedEncoderSAC(StepLoopSAC):
         gradient steps at once (1000 with the paper's settings), each updating the actor and the targets, then one
         step per call as usual (the intervals count on from there). False: one step per call from the start. At paper
         size the burst costs 1000 updates before the 1001st environment step: about 8 to 16 minutes in fp32 on a
-        2-core CPU, a few seconds on a GPU. Models that were trained or loaded with updates do not burst again.
+        2-core CPU, a few seconds on a GPU; ``learn(progress_bar=True)`` (or a ``ProgressBarCallback``, or
+        ``verbose=1``) prints its progress at every tenth. Models that were trained or loaded with updates do not
+        burst again.
     :param image_pad: random-shift padding in pixels for image keys (4; 0 turns augmentation off)
     :param compile: run each gradient step as one ``torch.compile`` graph (CUDA graphs on CUDA, inductor on CPU; see
         :mod:`sb3_mib.compiling`); a dict passes ``torch.compile``'s options. The same computation as eager (the same
