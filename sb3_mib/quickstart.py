@@ -16,7 +16,7 @@ random policy (four runs ended at 56.6, 54.8, 99.6 and 32.7, random 33.3).
 The scale-down from the paper, stated because results at this size say nothing about the paper's numbers:
 3000 agent steps (12K environment steps at the action repeat of 4, against the paper's 1M), 32x32 images instead
 of 84x84, fast rendering, batch 32, 256-unit hidden layers instead of 1024, 500 random steps instead of 1000,
-4-episode training evaluations and a 5-episode final one per condition, and ``precision="auto"`` (bf16 where the CPU
+3-episode training evaluations and a 4-episode final one per condition, and ``precision="auto"`` (bf16 where the CPU
 or GPU runs it natively, fp32 elsewhere: :mod:`sb3_mib.hardware`). The MIB model itself (encoders, stochastic
 bottleneck, InfoNCE with the bilinear score) is the paper's. The size is set by the slowest CPU we measured, a 2-core
 Xeon Skylake without bf16, where an fp32 update at 48x48 and batch 64 takes 200 ms (71 ms at 32x32 and batch 32);
@@ -36,9 +36,10 @@ DEFAULT_ENV = "sb3_mib/HurdleCheetahRun-v0"
 IMAGE_SIZE = 32
 BATCH_SIZE = 32
 N_TIMESTEPS = 3000
-EVAL_EPISODES = 5  # per condition of the final evaluation, and of the random policy's reference line
-# Episodes of each evaluation during training (the curve's points): with 2, one point moved by 25 either way.
-TRAINING_EVAL_EPISODES = 4
+EVAL_EPISODES = 4  # per condition of the final evaluation, and of the random policy's reference line
+# Episodes of each evaluation during training (the curve's points): with 2, one point moved by 25 either way; 3 keep
+# the command within 8 minutes on our slowest CPU (an episode costs 3.7 s there, mostly rendering).
+TRAINING_EVAL_EPISODES = 3
 POLICY_KWARGS = (
     "dict(net_arch=[256, 256], projection_hidden_dim=256, "
     "features_extractor_kwargs=dict(vector_hidden_dim=256, fusion_hidden_dim=256))"
