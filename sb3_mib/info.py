@@ -2,7 +2,8 @@
 
 Like SB3's ``get_system_info()``: the versions that matter, the CPU's capability (AVX2, AVX-512, AMX), cores and torch
 threads, the CUDA device and whether it has bf16, the MuJoCo GL backend that works, and what ``precision="auto"``
-resolves to. ``--speed`` adds a measured paper-size MIB update rate in each precision (about 10-30 s), so that the
+resolves to. ``--speed`` adds a measured paper-size MIB update rate in each precision (16 s on a 2-core Skylake; 37 s
+where bf16 is emulated in software, as on an AVX2 CPU, one bf16 step taking most of it), so that the
 choice of ``"auto"`` can be checked against measurement.
 
     python -m sb3_mib.info            # paste its output into the issue
@@ -80,7 +81,7 @@ class _PaperShapedEnv(gym.Env):
 
 
 def measure_update_rates(
-    precisions: Sequence[str] = ("fp32", "bf16"), seconds: float = 4.0, batch_size: int = 128, device: str = "auto"
+    precisions: Sequence[str] = ("fp32", "bf16"), seconds: float = 2.0, batch_size: int = 128, device: str = "auto"
 ) -> dict[str, dict[str, float]]:
     """Gradient steps per second of the paper-size MIB update (the paper's networks, batch 128, 9x84x84 + 20), eager,
     in each precision, on random transitions: each precision steps for about ``seconds`` after one untimed step (a
@@ -132,7 +133,7 @@ def system_info(print_info: bool = False, speed: bool = False) -> dict[str, Any]
     ``precision="auto"`` resolves to; with ``speed``, measured MIB update rates per precision too.
 
     :param print_info: print it as a bulleted list (what ``python -m sb3_mib.info`` prints)
-    :param speed: add ``"update_rates"``: :func:`measure_update_rates` (about 10-30 s)
+    :param speed: add ``"update_rates"``: :func:`measure_update_rates` (15-40 s on 2 cores)
     :return: a nested dict of plain values
     """
     from sb3_mib import hardware

@@ -172,7 +172,7 @@ def test_system_info_reports_versions_capabilities_gl_and_auto(capsys):
 
 
 def test_system_info_speed_measures_each_precision_and_checks_auto(monkeypatch, capsys):
-    # The real measurement, at a tiny batch and budget (the command's own is a paper-size batch for about 4 s each).
+    # The real measurement, at a tiny batch and budget (the command's own is a paper-size batch for about 2 s each).
     monkeypatch.setattr(info, "measure_update_rates", functools.partial(info.measure_update_rates, batch_size=4, seconds=0.05))
     report = info.main(["--speed"])
     printed = capsys.readouterr().out
