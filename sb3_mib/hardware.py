@@ -35,11 +35,14 @@ __all__ = [
     "cuda",
     "cuda_graphs",
     "default_device",
+    "describe",
     "fused_conv_relu",
     "image_memory_format",
     "native_bf16",
+    "report",
     "resolve_precision",
     "set_tf32",
+    "tf32_enabled",
     "torch_threads",
 ]
 
@@ -103,10 +106,6 @@ class CUDACapability:
 
     @property
     def native_bf16(self) -> bool:
-        return self.capability >= (8, 0)
-
-    @property
-    def tf32(self) -> bool:
         return self.capability >= (8, 0)
 
 
@@ -179,8 +178,9 @@ def default_device() -> str:
 
 
 def _device(device: th.device | str) -> th.device:
-    device = th.device(device if str(device) != "auto" else default_device())
-    return device
+    if isinstance(device, th.device):  # the hot path: the encoder and the train loop ask with a tensor's device
+        return device
+    return th.device(default_device() if device == "auto" else device)
 
 
 def native_bf16(device: th.device | str) -> bool:
@@ -244,9 +244,10 @@ def fused_conv_relu(device: th.device | str) -> bool:
 
 
 def image_memory_format() -> th.memory_format:
-    """The memory format of images and feature maps: channels-last everywhere. oneDNN's CPU convolutions are
-    channels-last kernels on AVX2, AVX-512 and AMX alike (1.35x faster MIB updates than NCHW, measured on AMX);
-    cuDNN takes either."""
+    """The memory format of images and feature maps: channels-last everywhere. oneDNN picks channels-last
+    convolution kernels on AVX2 and AVX-512 alike (``ONEDNN_VERBOSE=1``: ``brg_conv_fwd:avx2`` and
+    ``brg_conv_fwd:avx512_core`` on ``acdb`` tensors; an earlier measurement gave 1.35x faster MIB updates than
+    NCHW); cuDNN takes either."""
     return th.channels_last
 
 

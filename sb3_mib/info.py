@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import argparse
 import importlib.metadata
-import platform
 import re
 import sys
 import time
@@ -27,15 +26,8 @@ from gymnasium import spaces
 
 __all__ = ["measure_update_rates", "system_info"]
 
-_PACKAGES = {
-    "sb3-mib": "sb3-mib",
-    "PyTorch": "torch",
-    "Stable-Baselines3": "stable-baselines3",
-    "Gymnasium": "gymnasium",
-    "rl-zoo3": "rl-zoo3",
-    "MuJoCo": "mujoco",
-    "dm_control": "dm-control",
-}
+# Beside what SB3's get_system_info() reports (OS, Python, SB3, PyTorch, NumPy, Gymnasium, ...).
+_PACKAGES = {"sb3-mib": "sb3-mib", "rl-zoo3": "rl-zoo3", "MuJoCo": "mujoco", "dm_control": "dm-control"}
 
 
 def _version(distribution: str) -> str:
@@ -93,6 +85,7 @@ def measure_update_rates(
 
     import torch as th
     from stable_baselines3.common.buffers import DictReplayBuffer
+    from stable_baselines3.common.logger import configure
 
     from sb3_mib.mib import SAC
 
@@ -106,7 +99,7 @@ def measure_update_rates(
                 "MIBPolicy", env, batch_size=batch_size, buffer_size=batch_size * 2, replay_buffer_class=DictReplayBuffer,
                 learning_starts=0, initial_burst=False, precision=precision, seed=0, device=device,
             )  # fmt: skip
-        model._setup_learn(1)  # SB3's logger, which train() writes to
+        model.set_logger(configure(None, []))  # train() records its metrics there
         buffer = model.replay_buffer
         assert isinstance(buffer, DictReplayBuffer)
         for _ in range(batch_size * 2):
@@ -136,13 +129,14 @@ def system_info(print_info: bool = False, speed: bool = False) -> dict[str, Any]
     :param speed: add ``"update_rates"``: :func:`measure_update_rates` (15-40 s on 2 cores)
     :return: a nested dict of plain values
     """
+    from stable_baselines3.common.utils import get_system_info
+
     from sb3_mib import hardware
 
     probe = hardware.report()
     info: dict[str, Any] = {
         "versions": {
-            "Python": platform.python_version(),
-            "OS": platform.platform(),
+            **get_system_info(print_info=False)[0],
             **{name: _version(distribution) for name, distribution in _PACKAGES.items()},
             "PyTorch build": _torch_build(),
         },

@@ -107,12 +107,19 @@ class StepLoopSAC(SB3SAC):
 
     @classmethod
     def load(  # type: ignore[override]
-        cls: type[SelfStepLoopSAC], path: Any, env: Any = None, device: th.device | str = "auto", **kwargs: Any
+        cls: type[SelfStepLoopSAC],
+        path: Any,
+        env: Any = None,
+        device: th.device | str = "auto",
+        custom_objects: dict[str, Any] | None = None,
+        print_system_info: bool = False,
+        force_reset: bool = True,
+        **kwargs: Any,
     ) -> SelfStepLoopSAC:
         """SB3's ``load``; ``precision=`` is a new request for this machine (else the saved one is resolved anew)."""
         if "precision" in kwargs:
             kwargs["requested_precision"] = check_precision(kwargs["precision"])
-        return super().load(path, env=env, device=device, **kwargs)
+        return super().load(path, env, device, custom_objects, print_system_info, force_reset, **kwargs)
 
     def _update(self, data: DictReplayBufferSamples, update_actor: bool, update_targets: bool) -> dict[str, th.Tensor]:
         """One gradient step on a minibatch; returns its metrics (0-d tensors on the device)."""
