@@ -130,15 +130,26 @@ def test_an_avx2_machine_trains_in_bf16_on_aten_kernels_and_an_amx_one_takes_the
     assert model.precision == "bf16" and calls
 
 
-def test_the_probe_agrees_with_torch_on_this_machine():
-    cpu = hardware.cpu()
-    assert cpu.isa == th.backends.cpu.get_cpu_capability()
-    assert cpu.onednn_bf16 == bool(th.ops.mkldnn._is_mkldnn_bf16_supported())
-    flags = th.cpu.get_capabilities() if hasattr(th.cpu, "get_capabilities") else None
-    if flags is not None and cpu.onednn_max_isa is None:
-        assert cpu.avx2 == flags["avx2"] and cpu.amx_bf16 == flags["amx_bf16"] and cpu.avx512_bf16 == flags["avx512_bf16"]
-    assert cpu.native_bf16 <= cpu.onednn_bf16  # native bf16 is oneDNN bf16 that is not emulated
-    assert (hardware.cuda() is not None) == th.cuda.is_available()
+def _kernel_cpu_flags() -> set[str] | None:
+    """The CPU flags the Linux kernel reports (an account independent of torch's cpuinfo), or None off Linux."""
+    try:
+        with open("/proc/cpuinfo") as cpuinfo:
+            line = next(line for line in cpuinfo if line.startswith("flags"))
+    except (OSError, StopIteration):
+        return None
+    return set(line.split(":", 1)[1].split())
+
+
+def test_the_probe_agrees_with_the_kernels_cpu_flags_on_this_machine():
+    cpu, flags = hardware.cpu(), _kernel_cpu_flags()
+    if flags is None or cpu.onednn_max_isa is not None:
+        pytest.skip("needs Linux's /proc/cpuinfo and no ONEDNN_MAX_CPU_ISA cap")
+    assert cpu.avx2 == ("avx2" in flags)
+    assert cpu.avx512 == ({"avx512f", "avx512bw", "avx512vl", "avx512dq"} <= flags)
+    assert cpu.avx512_bf16 == ("avx512_bf16" in flags) and cpu.amx_bf16 == ("amx_bf16" in flags)
+    # oneDNN's bf16 kernels need AVX-512 (BW, VL, DQ) or AVX-NE-CONVERT; AVX2 alone has none.
+    assert cpu.onednn_bf16 == (cpu.avx512 or "avx_ne_convert" in flags)
+    assert hardware.resolve_precision("auto", "cpu")[0] == ("bf16" if {"avx512_bf16", "amx_bf16"} & flags else "fp32")
 
 
 def test_onednn_isa_cap_makes_this_machine_an_avx2_one_and_bf16_still_runs():
