@@ -50,16 +50,16 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
-from sb3_mib.baselines.registry import CONTENDERS
-from sb3_mib.cli import parse_key_values
-from sb3_mib.conditions import CLEAN, NATURAL_BACKGROUNDS, condition_label
-from sb3_mib.grid import RunSpec, ZeroShot, run_grid
-from sb3_mib.reports import plot_curves, plot_robustness
-from sb3_mib.rollouts import random_policy_returns
-from sb3_mib.scores import all_tasks_summary, final_scores, final_summary, robustness_summary
-from sb3_mib.statistics import summarize
-from sb3_mib.tables import iqm_table, paper_table, robustness_table
-from sb3_mib.zoo_runs import env_folder_name
+from sb3_mib.experiments.arguments import parse_key_values
+from sb3_mib.experiments.conditions import CLEAN, NATURAL_BACKGROUNDS, condition_label
+from sb3_mib.experiments.figures import plot_curves, plot_robustness
+from sb3_mib.experiments.grid import RunSpec, ZeroShot, run_grid
+from sb3_mib.experiments.rollouts import random_policy_returns
+from sb3_mib.experiments.scores import all_tasks_summary, final_scores, final_summary, robustness_summary
+from sb3_mib.experiments.statistics import summarize
+from sb3_mib.experiments.tables import iqm_table, paper_table, robustness_table
+from sb3_mib.experiments.zoo_runs import env_folder_name
+from sb3_mib.registry import CONTENDERS, small_widths
 
 HURDLE_TASKS = (
     "sb3_mib/HurdleWalkerWalk-v0",
@@ -94,20 +94,6 @@ class Profile:
     """GPUs each run reserves on Ray (Ray hides the GPUs from a run that reserves none)."""
     zero_shot: ZeroShot = dataclasses.field(default_factory=ZeroShot)
     """The zero-shot evaluation of every finished run (the paper's robustness tests)."""
-
-
-def small_widths(method: str, hidden: int = 256) -> dict[str, Any]:
-    """policy_kwargs that shrink every hidden layer of ``method`` to ``hidden`` units (cpu-small)."""
-    extractor: dict[str, Any] = {"vector_hidden_dim": hidden}
-    policy: dict[str, Any] = {"net_arch": [hidden, hidden], "features_extractor_kwargs": extractor}
-    if method.startswith("mib"):
-        policy["projection_hidden_dim"] = hidden
-        extractor["fusion_hidden_dim"] = hidden
-    elif method == "db_sac":
-        policy["db_hidden_dim"] = hidden
-    elif method == "mummi_sac":
-        extractor["expert_hidden_dim"] = hidden
-    return policy
 
 
 PROFILES: dict[str, Profile] = {

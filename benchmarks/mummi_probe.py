@@ -45,8 +45,8 @@ from stable_baselines3.common.monitor import Monitor
 
 import sb3_mib  # noqa: F401  (registers the env ids)
 from sb3_mib.baselines.mummi_sac import MuMMISAC
-from sb3_mib.baselines.registry import make
-from sb3_mib.cli import parse_key_values
+from sb3_mib.experiments.arguments import parse_key_values
+from sb3_mib.registry import make
 
 TASK = "sb3_mib/HurdleWalkerWalk-v0"
 RESULTS = Path(__file__).parent / "results" / "mummi_probe.json"

@@ -7,7 +7,7 @@ Both buffers are built at ``--capacity`` transitions (default 10K) with the pape
 - bytes: the sum of ``nbytes`` of the buffer's numpy arrays (allocated bytes; SB3's ``np.zeros`` is lazily backed by
   the OS, so RSS would understate it), divided by the capacity and extrapolated linearly to 100K and 1M. Both layouts
   are linear in the capacity (ours up to a constant of one episode's first stack), and the exact figure of ours
-  from :func:`sb3_mib.buffers.frame_stack_memory_bytes` is printed beside the extrapolation.
+  from :func:`sb3_mib.engine.buffers.frame_stack_memory_bytes` is printed beside the extrapolation.
 - sample(): seconds per call at batch 128 and 512, median over interleaved rounds (the machine may be shared).
 
 The same is measured for the four-sensor layout of issue 19 (``sensors=("image", "proprio", "touch", "depth")``:
@@ -33,7 +33,7 @@ import torch as th
 from gymnasium import spaces
 from stable_baselines3.common.buffers import DictReplayBuffer
 
-from sb3_mib.buffers import FrameStackReplayBuffer, frame_stack_memory_bytes, replay_buffer_nbytes
+from sb3_mib.engine.buffers import FrameStackReplayBuffer, frame_stack_memory_bytes, replay_buffer_nbytes
 
 FRAME_STACK, FRAME_SHAPE, PROPRIO, ACTION = 3, (3, 84, 84), 20, 6
 # The layouts measured: image keys -> the shape of one frame, vector keys -> their length.

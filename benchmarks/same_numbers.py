@@ -92,7 +92,7 @@ def _attribute(model: object, dotted: str) -> object:
 
 def run(name: str, actor_encoder: str) -> dict[str, th.Tensor]:
     """Everything six gradient steps of ``name`` leave behind, by a stable name."""
-    from sb3_mib.baselines.registry import make
+    from sb3_mib.registry import make
 
     model = make(
         name,
@@ -123,7 +123,7 @@ def run(name: str, actor_encoder: str) -> dict[str, th.Tensor]:
 
 
 def collect() -> dict[str, dict[str, th.Tensor]]:
-    from sb3_mib.baselines.registry import CONTENDERS
+    from sb3_mib.registry import CONTENDERS
 
     names = [name for name, contender in CONTENDERS.items() if not getattr(contender, "env_kwargs", None)]  # 2 sensors
     return {f"{name}/{mode}": run(name, mode) for name in names for mode in ("shared", "sac_ae")}

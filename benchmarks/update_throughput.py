@@ -52,7 +52,7 @@ from stable_baselines3.common.buffers import DictReplayBuffer
 from stable_baselines3.common.logger import configure
 
 from sb3_mib import SAC, MIBExtractor, hardware
-from sb3_mib.baselines.registry import make
+from sb3_mib.registry import make
 
 COMPILE_METHODS = ("mib", "mib_non_loss", "vanilla_sac", "drq_sac", "db_sac", "mummi_sac")
 ACTOR_PASS_METHODS = ("mib", "vanilla_sac")
@@ -171,8 +171,8 @@ def encoder_flops(encoder: th.nn.Module, image_shape: tuple[int, ...], batch_siz
 
 def time_encoder(precision: str, env: PaperShapedEnv, batch_size: int, device: str, repeats: int = 10) -> tuple[float, float]:
     """Seconds per forward + backward of MIB's image encoder at ``batch_size`` in ``precision``, and its FLOPs."""
-    from sb3_mib.encoders import ConvEncoder
-    from sb3_mib.precision import autocast, compute_dtype
+    from sb3_mib.nn.encoders import ConvEncoder
+    from sb3_mib.nn.precision import autocast, compute_dtype
 
     encoder = ConvEncoder(env.observation_space["image"]).to(device)
     pixels = th.randint(0, 256, (batch_size, *env.observation_space["image"].shape), dtype=th.uint8, device=device)

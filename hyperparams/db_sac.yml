@@ -23,7 +23,7 @@ db_sac_defaults: &db_sac
   nce_weight: 0.01
   likelihood_weight: 0.1
   callback:
-    - sb3_mib.callbacks.ProgressCSVCallback
+    - sb3_mib.experiments.callbacks.ProgressCSVCallback
 
 walker: &walker
   <<: *db_sac

@@ -22,7 +22,7 @@ drq_sac_defaults: &drq_sac
   target_augmentations: 2     # K: augmented next observations averaged in the target Q
   q_augmentations: 2          # M: augmented observations averaged in the Q loss
   callback:
-    - sb3_mib.callbacks.ProgressCSVCallback
+    - sb3_mib.experiments.callbacks.ProgressCSVCallback
 
 walker: &walker
   <<: *drq_sac

@@ -25,9 +25,9 @@ mib_sac_defaults: &mib_sac
   gradient_steps: 1
   image_pad: 4                # random shift (DrQ)
   # rl-zoo3's logger writes stdout/TensorBoard only: this adds progress.csv (train/kl, train/info_nce, ...) to the run folder.
-  # To evaluate robustness during training too, list sb3_mib.callbacks.RobustnessEvalCallback here (see its docstring).
+  # To evaluate robustness during training too, list sb3_mib.experiments.callbacks.RobustnessEvalCallback here (see its docstring).
   callback:
-    - sb3_mib.callbacks.ProgressCSVCallback
+    - sb3_mib.experiments.callbacks.ProgressCSVCallback
 
 walker: &walker
   <<: *mib_sac

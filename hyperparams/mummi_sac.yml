@@ -27,7 +27,7 @@ mummi_sac_defaults: &mummi_sac
   free_nats: 3.0              # MuMMI's: the batch-mean KL is clamped from below at 3 nats
   contrastive_temperature: 0.2  # on squared distances between unit codes (SimCLR's 0.1 on the cosine)
   callback:
-    - sb3_mib.callbacks.ProgressCSVCallback
+    - sb3_mib.experiments.callbacks.ProgressCSVCallback
 
 walker: &walker
   <<: *mummi_sac

@@ -20,7 +20,7 @@ vanilla_sac_defaults: &vanilla_sac
   encoder_tau: 0.05           # target encoder EMA (SAC-AE)
   image_pad: 0                # raw images, no random shift: see vanilla_sac.py (image_pad:4 is the other reading)
   callback:
-    - sb3_mib.callbacks.ProgressCSVCallback
+    - sb3_mib.experiments.callbacks.ProgressCSVCallback
 
 walker: &walker
   <<: *vanilla_sac

@@ -9,22 +9,23 @@ from __future__ import annotations
 import importlib
 from typing import TYPE_CHECKING, Any
 
+from sb3_mib import _moved
 from sb3_mib.envs import register_envs
 
 __version__ = "0.1.0"
 
 if TYPE_CHECKING:
-    from sb3_mib.encoders import MIBExtractor
     from sb3_mib.info import system_info
     from sb3_mib.mib import SAC, MIBPolicy
     from sb3_mib.mib import SAC as MIBSAC
+    from sb3_mib.mib.extractor import MIBExtractor
 
 # Public name -> module that defines it; resolved lazily so that env registration imports no torch.
 _LAZY = {
     "SAC": "sb3_mib.mib",
     "MIBSAC": "sb3_mib.mib",
     "MIBPolicy": "sb3_mib.mib",
-    "MIBExtractor": "sb3_mib.encoders",
+    "MIBExtractor": "sb3_mib.mib.extractor",
     "system_info": "sb3_mib.info",
 }
 
@@ -39,4 +40,5 @@ def __getattr__(name: str) -> Any:
     raise AttributeError(f"module 'sb3_mib' has no attribute {name!r}")
 
 
+_moved.install()
 register_envs()

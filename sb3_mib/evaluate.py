@@ -6,7 +6,7 @@ video backgrounds (the test split of a video folder, or the offline procedural `
 writes ``evaluation.csv`` (one row per episode), ``evaluation.json`` (the summary) and ``evaluation.md``.
 It prints the Markdown table in the paper's form, mean +- standard error across seeds of each seed's
 mean return, and beside it the interquartile mean (IQM) across seeds with a 95% bootstrap confidence
-interval (Agarwal et al. 2021, computed by :mod:`sb3_mib.statistics` with numpy the way ``rliable`` does,
+interval (Agarwal et al. 2021, computed by :mod:`sb3_mib.experiments.statistics` with numpy the way ``rliable`` does,
 to avoid its heavy dependencies). Example::
 
     python -m sb3_mib.evaluate --env sb3_mib/HurdleWalkerWalk-v0 -f logs --algo mib_sac sac \\
@@ -22,28 +22,29 @@ reads them); ``--env-kwargs`` overrides them. Every model meets the same sequenc
 from __future__ import annotations
 
 import argparse
-import csv
 import difflib
-import json
 import sys
 from collections.abc import Sequence
 from dataclasses import asdict
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING
 
-import numpy as np
-
-from sb3_mib.cli import check_env_id, parse_key_values
-from sb3_mib.conditions import DEFAULT_NOISE_STDS, Condition, make_conditions
-from sb3_mib.rollouts import evaluate_conditions, load_for_evaluation
-from sb3_mib.statistics import Estimate, summarize
-from sb3_mib.tables import evaluation_table
-from sb3_mib.zoo_runs import ModelRun, find_runs, read_run_config, resolve_model_path
+from sb3_mib.experiments.arguments import check_env_id, parse_key_values
+from sb3_mib.experiments.conditions import DEFAULT_NOISE_STDS, make_conditions
+from sb3_mib.experiments.evaluation import (
+    CSV_FIELDS,
+    file_statistics,
+    known_algorithms,
+    run_evaluation,
+    summarize_rows,
+    write_outputs,
+)
+from sb3_mib.experiments.statistics import Estimate
+from sb3_mib.experiments.tables import evaluation_table
+from sb3_mib.experiments.zoo_runs import ModelRun, find_runs, read_run_config, resolve_model_path
 
 if TYPE_CHECKING:
     from stable_baselines3.common.base_class import BaseAlgorithm
-
-CSV_FIELDS = ["method", "algo", "run", "model", "seed", "condition", "episode", "return", "length"]
 
 
 def algorithms() -> dict[str, type[BaseAlgorithm]]:
@@ -56,11 +57,7 @@ def algorithms() -> dict[str, type[BaseAlgorithm]]:
 
         return dict(ALGOS)
     except ImportError:  # rl-zoo3 is an optional dependency
-        from stable_baselines3 import SAC as SB3SAC
-
-        from sb3_mib.mib.sac import SAC
-
-        return {"mib_sac": SAC, "sac": SB3SAC}
+        return known_algorithms()
 
 
 def parse_model_spec(spec: str, env_id: str, known_algos: Sequence[str], load_best: bool = False) -> ModelRun:
@@ -95,132 +92,6 @@ def check_algo(algo: str, known_algos: Sequence[str]) -> None:
         raise ValueError(f"unknown method {algo!r}; {hint}choose one of {sorted(known_algos)}")
 
 
-def run_evaluation(
-    env_id: str,
-    runs: Sequence[ModelRun],
-    conditions: Sequence[Condition],
-    n_episodes: int = 10,
-    seed: int = 0,
-    env_kwargs: dict[str, Any] | None = None,
-    deterministic: bool = True,
-    device: str = "auto",
-    progress: bool = True,
-    algos: dict[str, type[BaseAlgorithm]] | None = None,
-) -> list[dict[str, Any]]:
-    """Evaluate every model under every condition.
-
-    :param env_id: the env id.
-    :param runs: the models.
-    :param conditions: the conditions (:func:`sb3_mib.conditions.make_conditions`).
-    :param n_episodes: episodes per model and condition.
-    :param seed: eval env seed.
-    :param env_kwargs: env options that override each run's recorded ones (e.g. ``image_size``).
-    :param deterministic: deterministic actions.
-    :param device: torch device.
-    :param progress: show a progress bar (tqdm), one tick per episode.
-    :param algos: algorithm name -> class (default: :func:`algorithms`).
-    :return: one row per episode: method, algo, run, model (its path), seed, condition, episode, return, length.
-    """
-    from tqdm.auto import tqdm
-
-    algos = algos if algos is not None else algorithms()
-    rows: list[dict[str, Any]] = []
-    with tqdm(total=len(runs) * len(conditions) * n_episodes, disable=not progress, unit="episode") as bar:
-        for run in runs:
-            model = load_for_evaluation(algos[run.algo], run.path, device)
-
-            def tick(condition: Condition, run: ModelRun = run) -> None:
-                bar.set_description(f"{run.label} {run.name} {condition.name}", refresh=False)
-                bar.update(1)
-
-            kwargs = {**run.env_kwargs, **(env_kwargs or {})}
-            try:
-                episodes = evaluate_conditions(
-                    model, conditions, n_episodes, env_id, kwargs, seed, deterministic=deterministic, on_episode=tick
-                )
-            except ValueError as error:
-                raise ValueError(f"{run.path}: {error}") from error
-            for condition, (returns, lengths) in episodes.items():
-                for episode, (ret, length) in enumerate(zip(returns, lengths, strict=True)):
-                    rows.append(
-                        {
-                            "method": run.label,
-                            "algo": run.algo,
-                            "run": run.name,
-                            "model": str(run.path),
-                            "seed": run.seed,
-                            "condition": condition,
-                            "episode": episode,
-                            "return": ret,
-                            "length": length,
-                        }
-                    )
-    return rows
-
-
-def summarize_rows(rows: Sequence[dict[str, Any]], reps: int = 2000, seed: int = 0) -> dict[str, dict[str, Estimate]]:
-    """method -> condition -> :func:`sb3_mib.statistics.summarize` of the runs' mean returns.
-
-    :param rows: :func:`run_evaluation` output.
-    :param reps: bootstrap resamples.
-    :param seed: bootstrap seed.
-    """
-    per_run: dict[str, dict[str, dict[str, list[float]]]] = {}
-    for row in rows:
-        per_run.setdefault(row["method"], {}).setdefault(row["condition"], {}).setdefault(row["model"], []).append(
-            row["return"]
-        )
-    return {
-        method: {
-            condition: summarize([float(np.mean(returns)) for returns in by_run.values()], reps=reps, seed=seed)
-            for condition, by_run in by_condition.items()
-        }
-        for method, by_condition in per_run.items()
-    }
-
-
-def file_statistics(estimate: Estimate) -> dict[str, Any]:
-    """An estimate as ``evaluation.json`` has always recorded it: ``n_runs``, ``mean``, ``se``, ``iqm``, ``iqm_ci``.
-
-    :param estimate: :func:`sb3_mib.statistics.summarize`'s statistics
-    """
-    return {
-        "n_runs": estimate["n"],
-        "mean": estimate["mean"],
-        "se": estimate["se"],
-        "iqm": estimate["iqm"],
-        "iqm_ci": estimate["ci"],
-    }
-
-
-def write_outputs(
-    output_dir: Path,
-    rows: Sequence[dict[str, Any]],
-    summary: dict[str, dict[str, Estimate]],
-    table: str,
-    metadata: dict[str, Any],
-) -> dict[str, Path]:
-    """Write ``evaluation.csv``, ``evaluation.json`` and ``evaluation.md`` into ``output_dir``.
-
-    :param output_dir: the folder
-    :param rows: :func:`run_evaluation`'s episodes
-    :param summary: :func:`summarize_rows`'s estimates
-    :param table: the Markdown table
-    :param metadata: what else ``evaluation.json`` records (env, conditions, runs, ...)
-    :return: name -> path of the files written.
-    """
-    output_dir.mkdir(parents=True, exist_ok=True)
-    paths = {"csv": output_dir / "evaluation.csv", "json": output_dir / "evaluation.json", "md": output_dir / "evaluation.md"}
-    with paths["csv"].open("w", newline="") as f:
-        writer = csv.DictWriter(f, fieldnames=CSV_FIELDS)
-        writer.writeheader()
-        writer.writerows(rows)
-    recorded = {method: {c: file_statistics(e) for c, e in by_condition.items()} for method, by_condition in summary.items()}
-    paths["json"].write_text(json.dumps({**metadata, "summary": recorded}, indent=2, default=str))
-    paths["md"].write_text(table + "\n")
-    return paths
-
-
 def build_parser() -> argparse.ArgumentParser:
     """The command line of ``python -m sb3_mib.evaluate``."""
     parser = argparse.ArgumentParser(prog="python -m sb3_mib.evaluate", description=__doc__.split("\n\n")[0])
@@ -251,7 +122,7 @@ def main(argv: Sequence[str] | None = None) -> dict[str, dict[str, Estimate]]:
     """Run the evaluation command.
 
     :param argv: arguments without the program name (default: ``sys.argv[1:]``).
-    :return: the summary (method -> condition -> :data:`sb3_mib.statistics.Estimate`).
+    :return: the summary (method -> condition -> :data:`sb3_mib.experiments.statistics.Estimate`).
     :raises SystemExit: with a one-line message on a bad input (unknown method or task, missing model or video folder).
     """
     args = build_parser().parse_args(argv)
@@ -308,6 +179,8 @@ def _main(args: argparse.Namespace) -> dict[str, dict[str, Estimate]]:
     print(f"\nWrote {', '.join(str(p) for p in paths.values())}")
     return summary
 
+
+__all__ = ["CSV_FIELDS", "file_statistics", "main", "run_evaluation", "summarize_rows", "write_outputs"]
 
 if __name__ == "__main__":
     main(sys.argv[1:])

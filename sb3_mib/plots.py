@@ -4,7 +4,7 @@ Mean across seeds with a 95% bootstrap confidence band, x in ENVIRONMENT steps (
 action repeat, the paper's unit), one line per method, saved as a PNG. The data come from each run
 folder (``<log folder>/<algo>/<env>_<id>``): the zoo's ``evaluations.npz`` (``--source eval``, the mean
 return of each periodic evaluation), the training episodes' ``*.monitor.csv`` (``--source monitor``), or
-:class:`~sb3_mib.callbacks.RobustnessEvalCallback`'s ``robustness_evaluations.npz`` (``--source
+:class:`~sb3_mib.experiments.callbacks.RobustnessEvalCallback`'s ``robustness_evaluations.npz`` (``--source
 robustness``: one panel per condition). Runs are interpolated onto a common grid over the steps all of
 them reached. Example::
 
@@ -20,54 +20,10 @@ from pathlib import Path
 
 import numpy as np
 
-from sb3_mib.cli import check_env_id
-from sb3_mib.statistics import Band, curve_bands
-from sb3_mib.zoo_runs import SOURCES, collect, env_folder_name, read_run_config, run_folders
-
-
-def plot(
-    panels: dict[str, dict[str, Band]],
-    title: str,
-    output: Path,
-    references: dict[str, float] | None = None,
-    xlabel: str = "environment steps",
-    ylabels: dict[str, str] | None = None,
-    markers: bool = False,
-) -> None:
-    """Draw one panel per key of ``panels`` (mean line and 95% band per method) and save the PNG.
-
-    :param panels: panel -> method label -> its band (:func:`sb3_mib.statistics.curve_bands`)
-    :param title: the figure's title
-    :param output: the PNG file
-    :param references: label -> a return drawn as a dashed horizontal line on every panel (a random policy's)
-    :param xlabel: the x axis of every panel
-    :param ylabels: panel -> its y axis (default: episode return)
-    :param markers: mark each x of the data (a few measured levels rather than a curve)
-    """
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, axes = plt.subplots(1, len(panels), figsize=(5.5 * len(panels), 4), squeeze=False)
-    for ax, (panel, by_method) in zip(axes[0], panels.items(), strict=True):
-        for label, band in by_method.items():
-            seeds = f"{band['n_runs']} seed{'s' if band['n_runs'] > 1 else ''}"
-            (line,) = ax.plot(band["x"], band["mean"], marker="o" if markers else None, label=f"{label} ({seeds})")
-            ax.fill_between(band["x"], band["low"], band["high"], color=line.get_color(), alpha=0.25, linewidth=0)
-        for name, value in (references or {}).items():
-            ax.axhline(value, color="gray", linestyle="--", linewidth=1, label=name)
-        ax.set_xlabel(xlabel)
-        ax.set_ylabel((ylabels or {}).get(panel, "episode return"))
-        ax.set_title(title if len(panels) == 1 else panel)
-        ax.grid(alpha=0.3)
-        ax.legend()
-    if len(panels) > 1:
-        fig.suptitle(title)
-    fig.tight_layout()
-    output.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(output, dpi=120)
-    plt.close(fig)
+from sb3_mib.experiments.arguments import check_env_id
+from sb3_mib.experiments.figures import plot
+from sb3_mib.experiments.statistics import curve_bands
+from sb3_mib.experiments.zoo_runs import SOURCES, collect, env_folder_name, read_run_config, run_folders
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -126,7 +82,7 @@ def main(argv: Sequence[str] | None = None) -> Path:
         raise SystemExit(f"sb3_mib.plots: error: {error}") from error
     references = None
     if args.random_episodes:
-        from sb3_mib.rollouts import random_policy_returns
+        from sb3_mib.experiments.rollouts import random_policy_returns
 
         # What the runs' returns must beat to show that anything was learned.
         env_kwargs, _ = read_run_config(next(iter(runs.values()))[0], args.env)
@@ -144,6 +100,8 @@ def main(argv: Sequence[str] | None = None) -> Path:
     print(f"Wrote {args.output}")
     return args.output
 
+
+__all__ = ["main", "plot"]
 
 if __name__ == "__main__":
     main(sys.argv[1:])

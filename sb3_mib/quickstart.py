@@ -63,7 +63,7 @@ def commands(
     :param seeds: training seeds (two or more give the plot a confidence band).
     :param eval_episodes: episodes per condition in the evaluation.
     :param env_kwargs: extra ``key:value`` env options (rl-zoo3 syntax), after the quickstart's own.
-    :param precision: ``"auto"``, ``"bf16"`` or ``"fp32"`` (see :mod:`sb3_mib.precision`).
+    :param precision: ``"auto"``, ``"bf16"`` or ``"fp32"`` (see :mod:`sb3_mib.nn.precision`).
     :return: ``[module, *args]`` lists.
     """
     train = [

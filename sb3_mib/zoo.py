@@ -1,7 +1,7 @@
-"""RL Zoo integration: register ``mib_sac`` with rl-zoo3 (algorithm, hyperparameters, Optuna sampler).
+"""RL Zoo integration: register ``mib_sac`` and the baselines with rl-zoo3 (algorithm, hyperparameters, sampler).
 
-The paper's baselines ``vanilla_sac``, ``drq_sac``, ``db_sac`` and ``mummi_sac`` (:mod:`sb3_mib.baselines`) are
-registered as algorithms with their own ``hyperparams/<algo>.yml`` and Optuna sampler (:data:`SAMPLERS`).
+Every rl-zoo3 algorithm of :mod:`sb3_mib.registry` (``mib_sac``, ``vanilla_sac``, ``drq_sac``, ``db_sac``,
+``mummi_sac``, ...) is registered with its own ``hyperparams/<algo>.yml`` and Optuna sampler (:data:`SAMPLERS`).
 
 rl-zoo3 has no plugin mechanism: its scripts check ``--algo`` against ``rl_zoo3.utils.ALGOS`` when they
 parse their arguments, read ``hyperparams/<algo>.yml`` from rl-zoo3's own folder and look up the Optuna
@@ -33,14 +33,10 @@ from pathlib import Path
 from types import ModuleType
 from typing import Any
 
-# rl-zoo3 algorithm name -> "module:attribute" of the class; resolved when rl-zoo3 is imported.
-ALGORITHMS: dict[str, str] = {
-    "mib_sac": "sb3_mib.mib.sac:SAC",
-    "vanilla_sac": "sb3_mib.baselines.vanilla_sac:VanillaSAC",
-    "drq_sac": "sb3_mib.baselines.drq_sac:DrQSAC",
-    "db_sac": "sb3_mib.baselines.db_sac:DBSAC",
-    "mummi_sac": "sb3_mib.baselines.mummi_sac:MuMMISAC",
-}
+from sb3_mib import registry
+
+# rl-zoo3 algorithm name -> "module:attribute" of the class (the registry's); resolved when rl-zoo3 is imported.
+ALGORITHMS: dict[str, str] = {algo: method.algorithm_path for algo, method in registry.zoo_methods().items()}
 
 # Where the YAML files are looked up, in order: an explicit folder, the copy inside an installed
 # package (wheel builds put hyperparams/ there), the repository checkout (editable installs).
@@ -83,86 +79,30 @@ def algorithm_class(algo: str) -> type:
     return getattr(module, attribute)
 
 
-def _sample_sac_rates(trial: Any) -> dict[str, Any]:
-    # What every contender shares: SAC's rates and the encoders' EMA. The architecture, the batch size and the
-    # buffer stay as in the YAML, so a tiny test config stays tiny and the paper's model stays the paper's.
-    return {
-        "learning_rate": trial.suggest_float("learning_rate", 1e-4, 3e-3, log=True),
-        "tau": trial.suggest_float("tau", 0.005, 0.05, log=True),
-        "encoder_tau": trial.suggest_float("encoder_tau", 0.01, 0.1, log=True),
-    }
+def sampler(algo: str) -> Callable[..., dict[str, Any]]:
+    """The Optuna sampler of ``algo`` in rl-zoo3's ``HYPERPARAMS_SAMPLER`` signature: the registry's search space of
+    the method plus SAC's rates (:func:`sb3_mib.registry.sample_params`).
 
-
-def sample_mib_sac_params(trial: Any, n_actions: int, n_envs: int, additional_args: dict) -> dict[str, Any]:
-    """Optuna sampler for ``mib_sac`` (rl-zoo3's ``HYPERPARAMS_SAMPLER`` signature).
-
-    Samples what the MIB objective adds to SAC (alpha, the MIB learning rate) and the rates it interacts with.
-
-    :param trial: the Optuna trial.
-    :param n_actions: size of the action space (unused).
-    :param n_envs: number of training envs (unused).
-    :param additional_args: rl-zoo3's extra arguments (unused).
-    :return: keyword arguments of :class:`sb3_mib.SAC`.
+    :param algo: a key of :data:`ALGORITHMS`.
     """
-    return {
-        "kl_coef": trial.suggest_float("kl_coef", 1e-6, 1e-2, log=True),
-        "mib_learning_rate": trial.suggest_float("mib_learning_rate", 1e-5, 1e-3, log=True),
-        **_sample_sac_rates(trial),
-    }
 
+    def sample(trial: Any, n_actions: int, n_envs: int, additional_args: dict) -> dict[str, Any]:
+        return registry.sample_params(algo, trial)
 
-def sample_vanilla_sac_params(trial: Any, n_actions: int, n_envs: int, additional_args: dict) -> dict[str, Any]:
-    """Optuna sampler for ``vanilla_sac``: SAC's rates, and whether the images get the random shift."""
-    return {"image_pad": trial.suggest_categorical("image_pad", [0, 4]), **_sample_sac_rates(trial)}
-
-
-def sample_drq_sac_params(trial: Any, n_actions: int, n_envs: int, additional_args: dict) -> dict[str, Any]:
-    """Optuna sampler for ``drq_sac``: SAC's rates and DrQ's K (target) and M (Q) augmentation counts."""
-    return {
-        "target_augmentations": trial.suggest_int("target_augmentations", 1, 2),
-        "q_augmentations": trial.suggest_int("q_augmentations", 1, 2),
-        **_sample_sac_rates(trial),
-    }
-
-
-def sample_db_sac_params(trial: Any, n_actions: int, n_envs: int, additional_args: dict) -> dict[str, Any]:
-    """Optuna sampler for ``db_sac``: the Dynamic Bottleneck's three loss weights and its learning rate."""
-    return {
-        "kl_weight": trial.suggest_float("kl_weight", 1e-3, 1.0, log=True),
-        "nce_weight": trial.suggest_float("nce_weight", 1e-3, 1.0, log=True),
-        "likelihood_weight": trial.suggest_float("likelihood_weight", 1e-3, 1.0, log=True),
-        "db_learning_rate": trial.suggest_float("db_learning_rate", 1e-5, 1e-3, log=True),
-        **_sample_sac_rates(trial),
-    }
-
-
-def sample_mummi_sac_params(trial: Any, n_actions: int, n_envs: int, additional_args: dict) -> dict[str, Any]:
-    """Optuna sampler for ``mummi_sac``: the weight of the contrastive term and its learning rate."""
-    return {
-        "contrastive_coef": trial.suggest_float("contrastive_coef", 1e-2, 10.0, log=True),
-        "mummi_learning_rate": trial.suggest_float("mummi_learning_rate", 1e-5, 1e-3, log=True),
-        **_sample_sac_rates(trial),
-    }
+    sample.__name__ = sample.__qualname__ = f"sample_{algo}_params"
+    return sample
 
 
 def convert_sampled_params(sampled_params: dict[str, Any]) -> dict[str, Any]:
     """Turn an Optuna trial's ``params`` back into keyword arguments (``--trial-id`` loading).
 
-    :param sampled_params: the trial's parameters; every sampler above names them as keyword arguments.
+    :param sampled_params: the trial's parameters; every sampler names them as keyword arguments.
     """
     return dict(sampled_params)
 
 
-convert_mib_sac_params = convert_sampled_params  # the name rl-zoo3's convention gives it
-
 # rl-zoo3 algorithm -> its Optuna sampler (the converter is the same for all: the names are the arguments).
-SAMPLERS: dict[str, Callable[..., dict[str, Any]]] = {
-    "mib_sac": sample_mib_sac_params,
-    "vanilla_sac": sample_vanilla_sac_params,
-    "drq_sac": sample_drq_sac_params,
-    "db_sac": sample_db_sac_params,
-    "mummi_sac": sample_mummi_sac_params,
-}
+SAMPLERS: dict[str, Callable[..., dict[str, Any]]] = {algo: sampler(algo) for algo in ALGORITHMS}
 
 
 def _patch_utils(module: ModuleType) -> None:

@@ -18,7 +18,7 @@ from test_zoo import ENV_ID, HOOKED, TINY_POLICY, run_python, zoo_train_args
 
 from sb3_mib import SAC, MIBPolicy
 from sb3_mib.baselines import make
-from sb3_mib.encoders import ConvEncoder
+from sb3_mib.nn.encoders import ConvEncoder
 
 BATCH = 32
 METHODS = ["mib", "mib_non_loss", "vanilla_sac", "drq_sac", "db_sac", "mummi_sac"]

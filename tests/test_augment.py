@@ -5,7 +5,7 @@ from __future__ import annotations
 import torch as th
 from torch.nn import functional as F
 
-from sb3_mib.augment import random_shift
+from sb3_mib.nn.augment import random_shift
 
 
 def test_random_shift_matches_pad_and_crop():

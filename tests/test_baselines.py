@@ -24,9 +24,9 @@ from sb3_mib.baselines import (
     make,
 )
 from sb3_mib.baselines.mummi_sac import mse_scores
-from sb3_mib.baselines.registry import contender_kwargs
-from sb3_mib.buffers import FrameStackReplayBuffer
 from sb3_mib.engine import sac as engine_sac
+from sb3_mib.engine.buffers import FrameStackReplayBuffer
+from sb3_mib.registry import contender_kwargs
 
 BATCH = 32
 BASELINES = ["vanilla_sac", "drq_sac", "db_sac", "mummi_sac"]

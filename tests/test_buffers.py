@@ -17,7 +17,7 @@ from stable_baselines3.common.env_util import make_vec_env
 from stable_baselines3.common.save_util import load_from_pkl, save_to_pkl
 from stable_baselines3.common.torch_layers import BaseFeaturesExtractor
 
-from sb3_mib.buffers import FrameStackReplayBuffer, frame_stack_memory_bytes, replay_buffer_nbytes
+from sb3_mib.engine.buffers import FrameStackReplayBuffer, frame_stack_memory_bytes, replay_buffer_nbytes
 
 K, C, HW, PROPRIO, ACTION = 3, 3, 8, 5, 2
 # Episode lengths per env (cycled): different per env, with one-step episodes
@@ -343,7 +343,7 @@ def test_the_device_draw_is_uniform_integers_eager_and_compiled() -> None:
     """The device buffer's draw (``uniform_below``) is integer throughout. A float draw scaled by the number of slots
     (what it was) is biased under inductor, whose ``torch.rand`` is float32: with 2**26 + 1 slots, a float32 uniform
     (24 bits) times the slot count lands on multiples of 4 only, and at 1e5 slots some slots got 0.6% more draws."""
-    from sb3_mib.buffers import uniform_below
+    from sb3_mib.engine.buffers import uniform_below
 
     total = th.tensor(2**26 + 1)
     compiled = th.compile(uniform_below, backend="inductor", fullgraph=True, dynamic=False)

@@ -13,8 +13,8 @@ from stable_baselines3.common.env_util import make_vec_env
 from stable_baselines3.common.logger import configure
 
 import sb3_mib
-from sb3_mib.callbacks import ProgressCSVCallback, RobustnessEvalCallback
 from sb3_mib.envs import ProprioNoise
+from sb3_mib.experiments.callbacks import ProgressCSVCallback, RobustnessEvalCallback
 
 ENV_ID = "sb3_mib/HurdleWalkerWalk-v0"
 ENV_KWARGS = {"image_size": 32, "render_quality": "fast", "max_episode_steps": 10}
@@ -66,7 +66,7 @@ def test_robustness_eval_logs_every_condition_to_csv_and_tensorboard(tmp_path: P
     assert saved["results_clean"].shape == (2, 1)
     assert callback.last_mean_rewards.keys() == set(conditions)
     # What `python -m sb3_mib.plots --source robustness` draws: one panel per condition.
-    from sb3_mib.zoo_runs import load_curves
+    from sb3_mib.experiments.zoo_runs import load_curves
 
     curves = load_curves(tmp_path, "robustness")
     assert set(curves) == set(conditions) and list(curves["clean"][0]) == [20, 40]

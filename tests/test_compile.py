@@ -16,7 +16,7 @@ from conftest import TinyMultimodalEnv, tiny_policy_kwargs
 from stable_baselines3.common.logger import configure
 
 from sb3_mib import SAC
-from sb3_mib.baselines.registry import contender_kwargs, make
+from sb3_mib.registry import contender_kwargs, make
 
 LEARNING_STARTS, BATCH = 64, 16
 AOT_EAGER = {"backend": "aot_eager", "fullgraph": True}

@@ -12,7 +12,7 @@ from test_buffers import fake_stream, fill, make_spaces
 from test_compile import assert_same_training
 from test_precision import compare_one_minibatch
 
-from sb3_mib.buffers import FrameStackReplayBuffer
+from sb3_mib.engine.buffers import FrameStackReplayBuffer
 
 pytestmark = [
     pytest.mark.skipif(not th.cuda.is_available(), reason="needs a CUDA device"),

@@ -14,10 +14,10 @@ from conftest import TINY_POLICY_KWARGS
 from stable_baselines3.common.env_util import make_vec_env
 
 from sb3_mib import evaluate
-from sb3_mib.conditions import make_conditions
-from sb3_mib.statistics import interquartile_mean, stratified_bootstrap_ci, summarize
-from sb3_mib.tables import evaluation_table
-from sb3_mib.zoo_runs import ModelRun
+from sb3_mib.experiments.conditions import make_conditions
+from sb3_mib.experiments.statistics import interquartile_mean, stratified_bootstrap_ci, summarize
+from sb3_mib.experiments.tables import evaluation_table
+from sb3_mib.experiments.zoo_runs import ModelRun
 
 ENV_ID = "sb3_mib/HurdleWalkerWalk-v0"
 ENV_KWARGS = {"image_size": 32, "render_quality": "fast", "max_episode_steps": 8}

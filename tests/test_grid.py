@@ -1,4 +1,4 @@
-"""The learning benchmark (benchmarks/learning.py on sb3_mib.grid): a tiny grid in one process and on local Ray."""
+"""The learning benchmark (benchmarks/learning.py on sb3_mib.experiments.grid): a tiny grid in one process and on local Ray."""
 
 from __future__ import annotations
 
@@ -15,12 +15,12 @@ import gymnasium as gym
 import numpy as np
 import pytest
 
-from sb3_mib import grid
-from sb3_mib.callbacks import RunCheckpoint
-from sb3_mib.grid import RunSpec, ZeroShot, run_grid, run_one
-from sb3_mib.scores import all_tasks_summary, final_scores, final_summary, robustness_summary
-from sb3_mib.statistics import relative_returns, summarize
-from sb3_mib.tables import iqm_table, paper_table, robustness_table
+from sb3_mib.experiments import grid
+from sb3_mib.experiments.callbacks import RunCheckpoint
+from sb3_mib.experiments.grid import RunSpec, ZeroShot, run_grid, run_one
+from sb3_mib.experiments.scores import all_tasks_summary, final_scores, final_summary, robustness_summary
+from sb3_mib.experiments.statistics import relative_returns, summarize
+from sb3_mib.experiments.tables import iqm_table, paper_table, robustness_table
 
 BENCHMARK = Path(__file__).resolve().parents[1] / "benchmarks" / "learning.py"
 TASK = "sb3_mib/HurdleWalkerWalk-v0"
@@ -352,7 +352,7 @@ def test_cpu_small_overrides_build_every_method_with_256_unit_layers(method):
     from conftest import TinyMultimodalEnv
     from torch import nn
 
-    from sb3_mib.baselines.registry import make
+    from sb3_mib.registry import make
 
     learning = load_benchmark()
     (spec,) = learning.grid_specs(learning.PROFILES["cpu-small"], [method], [TASK], [0], small=True)

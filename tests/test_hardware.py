@@ -20,8 +20,9 @@ import torch as th
 from conftest import NoisyImageEnv, tiny_policy_kwargs
 from torch.nn import functional as F
 
-from sb3_mib import SAC, encoders, hardware, info
+from sb3_mib import SAC, hardware, info
 from sb3_mib.hardware import CPUCapability, CUDACapability
+from sb3_mib.nn import encoders
 
 AVX2 = CPUCapability(
     name="AMD EPYC (patched)", isa="AVX2", avx2=True, avx512=False, avx512_bf16=False, amx_bf16=False,
@@ -157,7 +158,7 @@ def test_onednn_isa_cap_makes_this_machine_an_avx2_one_and_bf16_still_runs():
         "import torch as th\n"
         "from gymnasium import spaces\n"
         "from sb3_mib import hardware\n"
-        "from sb3_mib.encoders import ConvEncoder\n"
+        "from sb3_mib.nn.encoders import ConvEncoder\n"
         "cpu = hardware.cpu()\n"
         "encoder = ConvEncoder(spaces.Box(0, 255, (3, 24, 24), 'uint8'), feature_dim=8, num_filters=4)\n"
         "with th.autocast('cpu', dtype=th.bfloat16):\n"

@@ -1,4 +1,5 @@
-"""The package's layout (issue 18): no sb3_mib module imports another in a cycle, and no module is over 500 lines.
+"""The package's layout (issues 18 and 25): the layers import downwards only, no sb3_mib module imports another in a
+cycle, and no module is over 500 lines.
 
 The import graph is read from the source with ``ast``, every ``import`` counted: module-level, inside functions and
 under ``TYPE_CHECKING`` (a cycle that only a deferred import breaks is still a cycle between the rooms).
@@ -12,7 +13,7 @@ from pathlib import Path
 PACKAGE = Path(__file__).resolve().parents[1] / "sb3_mib"
 MAX_LINES = 500
 # Allowed over MAX_LINES by the issue: the replay buffer and the video sources, as they are.
-LONG_MODULES = {"sb3_mib/buffers.py", "sb3_mib/envs/videos.py"}
+LONG_MODULES = {"sb3_mib/engine/buffers.py", "sb3_mib/envs/videos.py"}
 
 
 def module_files() -> dict[str, Path]:
@@ -99,14 +100,73 @@ def long_modules() -> dict[str, int]:
 
 def test_the_graph_reader_sees_deferred_and_from_imports():
     graph = import_graph()
-    assert "sb3_mib.conditions" in graph["sb3_mib.callbacks"]  # module level, ``from sb3_mib.conditions import ...``
-    assert "sb3_mib.baselines.registry" in graph["sb3_mib.tables"]  # inside a function
-    assert "sb3_mib.grid" in graph["sb3_mib.reports"]  # under TYPE_CHECKING
+    assert "sb3_mib.experiments.conditions" in graph["sb3_mib.experiments.callbacks"]  # module level, from-import
+    assert "sb3_mib.registry" in graph["sb3_mib.experiments.tables"]  # inside a function
+    assert "sb3_mib.experiments.grid" in graph["sb3_mib.experiments.figures"]  # under TYPE_CHECKING
     assert cycles({"a": {"b"}, "b": {"c"}, "c": {"a"}, "d": {"a"}}) == [["a", "b", "c"]]
 
 
 def test_no_import_cycle_among_the_package_modules():
     assert cycles(import_graph()) == []
+
+
+# The layers, bottom up. A module may import its own layer and the layers below; the commands and the registry sit at
+# the top. ``_moved`` (old import paths) and ``_build`` (the install step) import nothing of the package's layers.
+LAYERS = {
+    "machine": ("sb3_mib.hardware",),
+    "tasks": ("sb3_mib.envs",),
+    "nn": ("sb3_mib.nn",),
+    "engine": ("sb3_mib.engine",),
+    "methods": ("sb3_mib.mib", "sb3_mib.baselines"),
+    "experiments": ("sb3_mib.experiments", "sb3_mib.registry"),
+    "commands": ("sb3_mib",),  # everything else: zoo, train, evaluate, plots, quickstart, info, the package itself
+}
+INDEPENDENT = {"sb3_mib._moved", "sb3_mib._build"}
+
+
+def layer_of(module: str) -> str:
+    """The layer a module belongs to (its longest matching prefix)."""
+    matches = [
+        (len(prefix), layer)
+        for layer, prefixes in LAYERS.items()
+        for prefix in prefixes
+        if module == prefix or module.startswith(prefix + ".")
+    ]
+    return max(matches)[1]
+
+
+def upward_imports(graph: dict[str, set[str]]) -> list[str]:
+    """``a -> b`` for every import of a module from a higher layer, or from the algorithm side into the tasks."""
+    order = list(LAYERS)
+    found = []
+    for module, imported in sorted(graph.items()):
+        if module == "sb3_mib" or module in INDEPENDENT:
+            continue
+        for target in sorted(imported - INDEPENDENT - {"sb3_mib"}):
+            low, high = layer_of(module), layer_of(target)
+            # The tasks are a side of their own: they may ask the machine, never the algorithm (nn and above).
+            if order.index(high) > order.index(low) or (low == "tasks" and high != "tasks" and high != "machine"):
+                found.append(f"{module} ({low}) -> {target} ({high})")
+    return found
+
+
+def test_the_layer_check_sees_an_upward_import():
+    assert upward_imports({"sb3_mib.nn.losses": {"sb3_mib.experiments.grid"}}) == [
+        "sb3_mib.nn.losses (nn) -> sb3_mib.experiments.grid (experiments)"
+    ]
+    assert upward_imports({"sb3_mib.envs.hurdles": {"sb3_mib.nn.augment"}}) != []
+    assert upward_imports({"sb3_mib.mib.sac": {"sb3_mib.engine.sac", "sb3_mib.nn.losses", "sb3_mib.hardware"}}) == []
+    assert layer_of("sb3_mib.evaluate") == "commands" and layer_of("sb3_mib.registry") == "experiments"
+
+
+def test_the_layers_import_downwards_only():
+    """nn, engine, mib, baselines and envs never import the experiments or the commands; envs nothing of the algorithm."""
+    assert upward_imports(import_graph()) == []
+
+
+def test_the_moved_helpers_import_nothing_of_the_layers():
+    graph = import_graph()
+    assert all(graph[module] == set() for module in INDEPENDENT)
 
 
 def test_no_module_over_500_lines_but_the_allowed_ones():
@@ -115,9 +175,9 @@ def test_no_module_over_500_lines_but_the_allowed_ones():
 
 def test_plots_never_import_the_grid_and_statistics_need_only_numpy():
     graph = import_graph()
-    assert "sb3_mib.grid" not in graph["sb3_mib.plots"]
-    assert graph["sb3_mib.statistics"] == set()
-    statistics = ast.parse((PACKAGE / "statistics.py").read_text())
+    assert "sb3_mib.experiments.grid" not in graph["sb3_mib.plots"]
+    assert graph["sb3_mib.experiments.statistics"] == set()
+    statistics = ast.parse((PACKAGE / "experiments" / "statistics.py").read_text())
     imported = {alias.name for node in ast.walk(statistics) if isinstance(node, ast.Import) for alias in node.names}
     imported |= {node.module for node in ast.walk(statistics) if isinstance(node, ast.ImportFrom) and node.module}
     assert imported <= {"__future__", "math", "collections.abc", "typing", "numpy"}

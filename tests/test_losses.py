@@ -7,7 +7,7 @@ import math
 import pytest
 import torch as th
 
-from sb3_mib import losses
+from sb3_mib.nn import losses
 
 
 def test_kl_of_standard_normal_is_zero():

@@ -254,7 +254,7 @@ def test_bad_arguments_get_clear_errors():
 def test_frame_stacked_envs_get_the_frame_once_buffer_by_default():
     from stable_baselines3.common.buffers import DictReplayBuffer
 
-    from sb3_mib.buffers import FrameStackReplayBuffer
+    from sb3_mib.engine.buffers import FrameStackReplayBuffer
 
     model = make_model()
     assert isinstance(model.replay_buffer, FrameStackReplayBuffer)
@@ -310,7 +310,7 @@ def test_the_actors_log_prob_is_sb3s_without_state_on_the_distribution(tiny_env)
 def test_the_first_train_is_sac_aes_burst(name, tmp_path):
     """SAC-AE's train.py: its first update runs init_steps (learning_starts) updates, each with the actor's and the
     targets'; then one per call, at the intervals. A loaded model does not burst again; initial_burst=False opts out."""
-    from sb3_mib.baselines.registry import contender_kwargs, make
+    from sb3_mib.registry import contender_kwargs, make
 
     kwargs = {"policy_kwargs": tiny_policy_kwargs(name), "learning_starts": 24, "batch_size": BATCH, "seed": 0}
     model = make(name, TinyMultimodalEnv(), **kwargs)

@@ -10,9 +10,9 @@ import pytest
 import torch as th
 from conftest import TinyMultimodalEnv
 
-from sb3_mib import losses
 from sb3_mib.baselines import MuMMIPolicy, MuMMISAC, PoEExtractor
 from sb3_mib.baselines.mummi_sac import gaussian_kl, mse_scores, normalized_mse_scores
+from sb3_mib.nn import losses
 
 BATCH = 32
 KEYS = ("image", "proprio")

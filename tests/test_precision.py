@@ -14,7 +14,7 @@ from stable_baselines3.common.vec_env import DummyVecEnv
 from sb3_mib import SAC
 from sb3_mib.baselines import CONTENDERS, make
 from sb3_mib.engine.loop import NonFiniteMetricError
-from sb3_mib.precision import Float32LayerNorm, autocast, check_precision, float32
+from sb3_mib.nn.precision import Float32LayerNorm, autocast, check_precision, float32
 
 BATCH = 32
 pytestmark = pytest.mark.usefixtures("one_torch_thread")

@@ -9,7 +9,7 @@ import torch as th
 from conftest import TINY_POLICY_KWARGS, TinyMultimodalEnv
 
 from sb3_mib import SAC
-from sb3_mib.callbacks import ResumableCheckpointCallback
+from sb3_mib.experiments.callbacks import ResumableCheckpointCallback
 
 
 def test_checkpoint_keeps_model_and_replay_buffer_and_training_resumes(tmp_path):

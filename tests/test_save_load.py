@@ -12,7 +12,7 @@ from conftest import TINY_POLICY_KWARGS, TinyMultimodalEnv
 from stable_baselines3.common.save_util import load_from_zip_file
 
 from sb3_mib import SAC
-from sb3_mib.baselines.registry import CONTENDERS
+from sb3_mib.registry import CONTENDERS
 
 DATA = Path(__file__).parent / "data"
 

@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 from conftest import TINY_POLICY_KWARGS
 
-from sb3_mib.buffers import FrameStackReplayBuffer
+from sb3_mib.engine.buffers import FrameStackReplayBuffer
 from sb3_mib.envs.egocentric import TASKS, EgocentricEnv, make_env
 from sb3_mib.envs.hurdles import hurdle_geom_ids
 from sb3_mib.envs.perturbations import ProprioNoise
@@ -309,7 +309,7 @@ def test_white_noise_on_touch_like_proprio() -> None:
 
 def test_conditions_apply_to_a_four_sensor_env() -> None:
     """The robustness conditions need no change: white noise covers both vector sensors, the background only colour."""
-    from sb3_mib.conditions import make_conditions
+    from sb3_mib.experiments.conditions import make_conditions
 
     conditions = {c.name: c.env_kwargs for c in make_conditions(noise_stds=(0.1,), background="noise")}
     base = {"image_size": 16, "sensors": ALL, **FAST}
@@ -350,7 +350,7 @@ def test_mib_trains_on_four_sensors(tmp_path: Path, one_torch_thread: None) -> N
     """MIB with an encoder per sensor trains on the frame-once buffer, evaluates under every robustness condition
     (RobustnessEvalCallback), saves and loads. Episodes of 20 agent steps (action repeat 50) keep it short."""
     from sb3_mib import SAC
-    from sb3_mib.callbacks import RobustnessEvalCallback
+    from sb3_mib.experiments.callbacks import RobustnessEvalCallback
 
     env = gym.make("sb3_mib/HurdleWalkerWalk-v0", image_size=32, sensors=ALL, action_repeat=50, **FAST)
     policy_kwargs = copy.deepcopy(TINY_POLICY_KWARGS)

@@ -37,7 +37,7 @@ def load_benchmark(folder: Path) -> Any:
 
 
 def test_grid_reports_rebuild_the_committed_files_byte_for_byte(tmp_path: Path, monkeypatch: pytest.MonkeyPatch):
-    from sb3_mib import grid
+    from sb3_mib.experiments import grid
 
     out = tmp_path / "results" / "learning_cpu-small"
     for folder in ("per_run", "random_policy"):

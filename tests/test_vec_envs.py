@@ -12,7 +12,7 @@ from stable_baselines3.common.vec_env import SubprocVecEnv
 
 from sb3_mib import SAC
 from sb3_mib.baselines import make
-from sb3_mib.buffers import FrameStackReplayBuffer
+from sb3_mib.engine.buffers import FrameStackReplayBuffer
 
 N_ENVS = 2
 START = "fork"  # seconds instead of a fresh interpreter per worker; these envs hold no GL context to inherit

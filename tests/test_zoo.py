@@ -188,7 +188,7 @@ def test_continue_training_and_optimize_with_the_launcher(zoo_run: Path, tmp_pat
 
 def test_evaluate_and_plot_zoo_runs(zoo_run: Path, tmp_path: Path):
     from sb3_mib import evaluate, plots
-    from sb3_mib.zoo_runs import collect, run_folders
+    from sb3_mib.experiments.zoo_runs import collect, run_folders
 
     summary = evaluate.main(
         ["--env", ENV_ID, "-f", str(zoo_run), "--algo", "mib_sac", "-n", "1", "--noise-stds", "0.1", "--no-background",
@@ -207,7 +207,7 @@ def test_evaluate_and_plot_zoo_runs(zoo_run: Path, tmp_path: Path):
 
 
 def test_mean_and_confidence_band_across_seeds():
-    from sb3_mib.statistics import mean_and_ci
+    from sb3_mib.experiments.statistics import mean_and_ci
 
     x = np.array([0.0, 10.0, 20.0])
     band = mean_and_ci([(x, np.array([0.0, 1.0, 2.0])), (x + 5, np.array([2.0, 3.0, 4.0]))], reps=200)
@@ -253,7 +253,7 @@ def test_quickstart_pipeline_at_a_tiny_scale(tmp_path: Path, capsys: pytest.Capt
     assert (folder / "evaluation" / "evaluation.md").is_file()
     assert (folder / "learning_curve.png").read_bytes()[:4] == b"\x89PNG"
     # The curve's reference line: a random policy on the run's own env options (32x32, 10-step episodes).
-    from sb3_mib.rollouts import random_policy_returns
+    from sb3_mib.experiments.rollouts import random_policy_returns
 
     expected = np.mean(random_policy_returns(env_id, {"image_size": 32, "render_quality": "fast", "max_episode_steps": 10}, 1))
     assert f"random policy: mean return {expected:.1f} over 1 episodes" in out

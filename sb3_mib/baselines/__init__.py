@@ -5,18 +5,18 @@
 - :class:`DBSAC` (``db_sac``): the same plus the Dynamic Bottleneck loss on the concatenated codes.
 - :class:`MuMMISAC` (``mummi_sac``): MuMMI's stochastic product-of-experts state, its KL to a one-step prior and its
   InfoNCE between the state and each modality's expert of the same observation, on SAC (no world model).
-- :mod:`sb3_mib.baselines.registry`: MIB, its ablations and these baselines by name.
+
+Every method by name is in :mod:`sb3_mib.registry` (``CONTENDERS`` and ``make`` are still found here).
 """
 
+from sb3_mib._moved import forward_moved_names
 from sb3_mib.baselines.common import ConcatExtractor, ConcatPolicy, ConcatSAC
 from sb3_mib.baselines.db_sac import DBSAC, DBPolicy
 from sb3_mib.baselines.drq_sac import DrQSAC
 from sb3_mib.baselines.mummi_sac import MuMMIPolicy, MuMMISAC, PoEExtractor
-from sb3_mib.baselines.registry import CONTENDERS, make
 from sb3_mib.baselines.vanilla_sac import VanillaSAC
 
 __all__ = [
-    "CONTENDERS",
     "DBSAC",
     "ConcatExtractor",
     "ConcatPolicy",
@@ -27,5 +27,6 @@ __all__ = [
     "MuMMISAC",
     "PoEExtractor",
     "VanillaSAC",
-    "make",
 ]
+
+__getattr__ = forward_moved_names(__name__)  # CONTENDERS, make: moved to sb3_mib.registry

@@ -32,17 +32,17 @@ from stable_baselines3.common.policies import BasePolicy
 from stable_baselines3.common.torch_layers import BaseFeaturesExtractor
 from stable_baselines3.common.type_aliases import GymEnv, Schedule
 
-from sb3_mib.encoders import modality_encoders, sac_ae_weight_init
 from sb3_mib.engine.policies import SharedEncoderPolicy
 from sb3_mib.engine.sac import SharedEncoderSAC
+from sb3_mib.nn.encoders import modality_encoders, sac_ae_weight_init
 
 
 class ConcatExtractor(BaseFeaturesExtractor):
     """Per-key encoders whose codes are concatenated: ``s_t = [c_t^i, c_t^p]`` (the baselines' representation).
 
     :param observation_space: a ``spaces.Dict`` holding at least the keys named below
-    :param image_keys: keys of uint8 channel-first images, each encoded by its own :class:`~sb3_mib.encoders.ConvEncoder`
-    :param vector_keys: keys of 1-D vectors, each encoded by a :class:`~sb3_mib.encoders.VectorEncoder`
+    :param image_keys: keys of uint8 channel-first images, each encoded by its own :class:`~sb3_mib.nn.encoders.ConvEncoder`
+    :param vector_keys: keys of 1-D vectors, each encoded by a :class:`~sb3_mib.nn.encoders.VectorEncoder`
     :param encoder_feature_dim: size of each per-modality code (50); ``features_dim`` is this times the number of keys
     :param vector_hidden_dim: hidden width of the vector encoders (512)
     """

@@ -38,10 +38,10 @@ from stable_baselines3.common.type_aliases import GymEnv, Schedule
 from torch import nn
 from torch.nn import functional as F
 
-from sb3_mib import losses
 from sb3_mib.baselines.common import ConcatPolicy, ConcatSAC
-from sb3_mib.encoders import sac_ae_weight_init
-from sb3_mib.precision import Float32LayerNorm
+from sb3_mib.nn import losses
+from sb3_mib.nn.encoders import sac_ae_weight_init
+from sb3_mib.nn.precision import Float32LayerNorm
 
 
 def _mlp(input_dim: int, hidden_dim: int, output_dim: int) -> nn.Sequential:

@@ -106,10 +106,10 @@ from stable_baselines3.common.type_aliases import GymEnv, Schedule
 from torch import nn
 from torch.nn import functional as F
 
-from sb3_mib import losses
 from sb3_mib.baselines.common import ConcatExtractor, ConcatPolicy, ConcatSAC
-from sb3_mib.encoders import sac_ae_weight_init
-from sb3_mib.precision import float32
+from sb3_mib.nn import losses
+from sb3_mib.nn.encoders import sac_ae_weight_init
+from sb3_mib.nn.precision import float32
 
 # MuMMI's floor on every standard deviation (experts, posterior, prior): softplus(x) + 0.1.
 MIN_STD = 0.1

@@ -3,12 +3,12 @@
 :class:`StepLoopSAC` is SB3's SAC whose ``train()`` calls a subclass's gradient step (``_update``, one minibatch,
 returning its metrics as 0-d tensors) ``gradient_steps`` times, with the actor and the targets updated at intervals
 counted across calls. It holds what is the same for every method: the optimizer steps by role (``optimizer.step()``,
-or torch's functional Adam inside a compiled graph), the compiled step (:mod:`sb3_mib.compiling`), the minibatch drawn
+or torch's functional Adam inside a compiled graph), the compiled step (:mod:`sb3_mib.engine.compiling`), the minibatch drawn
 on the host or inside the graph (a buffer on the device), and the metrics summed on the device and recorded in SB3's
 logger only when it is read, so that no gradient step waits for the device. When they are read, a NaN or an infinity
 among them raises :class:`NonFiniteMetricError`, before anything is saved: a diverged run stops at its last good
 checkpoint instead of training on. Under ``precision="bf16"`` the steps and ``predict`` run under bf16 autocast
-(:mod:`sb3_mib.precision`).
+(:mod:`sb3_mib.nn.precision`).
 """
 
 from __future__ import annotations
@@ -25,9 +25,10 @@ from stable_baselines3.common.callbacks import CallbackList, ProgressBarCallback
 from stable_baselines3.common.logger import Logger
 from stable_baselines3.common.type_aliases import DictReplayBufferSamples, MaybeCallback
 
-from sb3_mib import compiling, hardware
-from sb3_mib.buffers import FrameStackReplayBuffer
-from sb3_mib.precision import autocast, check_precision
+from sb3_mib import hardware
+from sb3_mib.engine import compiling
+from sb3_mib.engine.buffers import FrameStackReplayBuffer
+from sb3_mib.nn.precision import autocast, check_precision
 
 __all__ = ["NonFiniteMetricError", "StepLoopSAC"]
 
@@ -57,7 +58,7 @@ class StepLoopSAC(SB3SAC):
     :param compile: run each gradient step as one ``torch.compile`` graph (see
         :class:`~sb3_mib.engine.sac.SharedEncoderSAC`); a dict passes ``torch.compile``'s options
     :param precision: ``"fp32"``, ``"bf16"`` (the gradient steps, ``predict`` and so collection and evaluation run
-        under bf16 autocast, see :mod:`sb3_mib.precision`) or ``"auto"`` (bf16 where the device runs it natively);
+        under bf16 autocast, see :mod:`sb3_mib.nn.precision`) or ``"auto"`` (bf16 where the device runs it natively);
         ``model.precision`` is the resolved one, ``model.requested_precision`` what was asked for
     :param args: :class:`stable_baselines3.SAC`'s arguments
     :param kwargs: :class:`stable_baselines3.SAC`'s arguments

@@ -33,7 +33,7 @@ from stable_baselines3.sac.policies import Actor, SACPolicy
 from torch import nn
 from torch.distributions import Normal
 
-from sb3_mib.encoders import sac_ae_weight_init, tied_conv_copy
+from sb3_mib.nn.encoders import sac_ae_weight_init, tied_conv_copy
 
 __all__ = ["ACTOR_ENCODERS", "SACAEActor", "SharedEncoderPolicy"]
 

@@ -43,11 +43,11 @@ from stable_baselines3.common.type_aliases import DictReplayBufferSamples, GymEn
 from stable_baselines3.sac.policies import SACPolicy
 
 from sb3_mib import hardware
-from sb3_mib.augment import random_shift
-from sb3_mib.buffers import FrameStackReplayBuffer
+from sb3_mib.engine.buffers import FrameStackReplayBuffer
 from sb3_mib.engine.loop import StepLoopSAC
 from sb3_mib.engine.policies import SharedEncoderPolicy
-from sb3_mib.precision import compute_dtype
+from sb3_mib.nn.augment import random_shift
+from sb3_mib.nn.precision import compute_dtype
 
 __all__ = ["SharedEncoderSAC"]
 
@@ -81,14 +81,14 @@ class SharedEncoderSAC(StepLoopSAC):
         burst again.
     :param image_pad: random-shift padding in pixels for image keys (4; 0 turns augmentation off)
     :param compile: run each gradient step as one ``torch.compile`` graph (CUDA graphs on CUDA, inductor on CPU; see
-        :mod:`sb3_mib.compiling`); a dict passes ``torch.compile``'s options. The same computation as eager (the same
+        :mod:`sb3_mib.engine.compiling`); a dict passes ``torch.compile``'s options. The same computation as eager (the same
         numbers with ``torch._inductor.config.fallback_random``, which makes compiled code draw eager's random
         numbers); the first ``train()`` pays the compilation (two graphs: the steps with and without the actor's
         update). It is not saved with the model: pass ``compile=True`` to ``load`` to compile a loaded model.
     :param precision: ``"fp32"`` (default), ``"bf16"`` or ``"auto"``. Under bf16 the convolutions and matmuls of the
         gradient steps, of ``predict`` and so of collection and evaluation run in bfloat16 under ``torch.autocast`` (on
         CPU and CUDA); parameters, gradients, optimizer states, LayerNorm statistics, the TD target and every loss stay
-        float32 (see :mod:`sb3_mib.precision`). ``"auto"`` is bf16 where the device runs it natively (CUDA of compute
+        float32 (see :mod:`sb3_mib.nn.precision`). ``"auto"`` is bf16 where the device runs it natively (CUDA of compute
         capability 8.0 or more, a CPU with AMX-BF16 or AVX512-BF16) and fp32 elsewhere, resolved when the model is built
         and again when it is loaded; an explicit ``"bf16"`` where it is only emulated warns once. ``model.precision``
         is the resolved value; both are saved with the model; ``load(path, precision="fp32")`` overrides them.
@@ -98,7 +98,7 @@ class SharedEncoderSAC(StepLoopSAC):
         ``gradient_steps=1`` (a warning says so if one is given)
 
     With the engine's policy and an env that exposes ``frame_stack`` (all sb3-mib tasks), the replay buffer defaults
-    to :class:`~sb3_mib.buffers.FrameStackReplayBuffer`, which stores each frame once (about 5.9x less memory than
+    to :class:`~sb3_mib.engine.buffers.FrameStackReplayBuffer`, which stores each frame once (about 5.9x less memory than
     SB3's ``DictReplayBuffer``); pass ``replay_buffer_class=DictReplayBuffer`` to opt out.
     """
 

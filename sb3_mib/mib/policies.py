@@ -32,8 +32,9 @@ from stable_baselines3.common.preprocessing import get_action_dim
 from stable_baselines3.common.type_aliases import Schedule
 from torch import nn
 
-from sb3_mib.encoders import MIBExtractor, sac_ae_weight_init
 from sb3_mib.engine.policies import SharedEncoderPolicy
+from sb3_mib.mib.extractor import MIBExtractor
+from sb3_mib.nn.encoders import sac_ae_weight_init
 
 SelfMIBPolicy = TypeVar("SelfMIBPolicy", bound="MIBPolicy")
 

@@ -27,9 +27,9 @@ from stable_baselines3.common.policies import BasePolicy
 from stable_baselines3.common.type_aliases import GymEnv
 from stable_baselines3.sac.policies import SACPolicy
 
-from sb3_mib import losses
 from sb3_mib.engine.sac import SharedEncoderSAC
 from sb3_mib.mib.policies import MIBPolicy, building_for_mib
+from sb3_mib.nn import losses
 
 
 class SAC(SharedEncoderSAC):
@@ -48,7 +48,7 @@ class SAC(SharedEncoderSAC):
     :param kwargs: the engine's (and SB3's SAC's) other arguments
 
     With ``"MIBPolicy"`` and an env that exposes ``frame_stack`` (all sb3-mib tasks), the replay buffer defaults
-    to :class:`~sb3_mib.buffers.FrameStackReplayBuffer`, which stores each frame once (about 5.9x less memory than
+    to :class:`~sb3_mib.engine.buffers.FrameStackReplayBuffer`, which stores each frame once (about 5.9x less memory than
     SB3's ``DictReplayBuffer``); pass ``replay_buffer_class=DictReplayBuffer`` to opt out.
     """
 

@@ -1,9 +1,9 @@
 """Markdown tables of estimates: the paper's table, IQM tables, the robustness tables (the paper's Tables 2 and 3)
 and the evaluation command's table.
 
-As in rliable, the tables receive estimates (:data:`sb3_mib.statistics.Estimate`, from :mod:`sb3_mib.scores` or
-:func:`sb3_mib.statistics.summarize`) and compute nothing: each cell is written by :func:`mean_se_cell` or
-:func:`iqm_cell`.
+As in rliable, the tables receive estimates (:data:`~sb3_mib.experiments.statistics.Estimate`, from
+:mod:`~sb3_mib.experiments.scores` or :func:`~sb3_mib.experiments.statistics.summarize`) and compute nothing:
+each cell is written by :func:`mean_se_cell` or :func:`iqm_cell`.
 """
 
 from __future__ import annotations
@@ -11,8 +11,8 @@ from __future__ import annotations
 import math
 from collections.abc import Callable, Sequence
 
-from sb3_mib.conditions import CLEAN, condition_label
-from sb3_mib.statistics import Estimate
+from sb3_mib.experiments.conditions import CLEAN, condition_label
+from sb3_mib.experiments.statistics import Estimate
 
 
 def format_number(value: float) -> str:
@@ -34,9 +34,9 @@ def format_ratio(value: float) -> str:
 def method_label(method: str) -> str:
     """A contender's name in the tables and legends (``mib`` -> ``MIB``); any other name as it is.
 
-    :param method: a name of :data:`sb3_mib.baselines.registry.CONTENDERS`, or a label already.
+    :param method: a name of :data:`sb3_mib.registry.CONTENDERS`, or a label already.
     """
-    from sb3_mib.baselines.registry import CONTENDERS
+    from sb3_mib.registry import CONTENDERS
 
     return CONTENDERS[method].label if method in CONTENDERS else method
 
@@ -96,7 +96,7 @@ def paper_table(
 ) -> str:
     """The paper's table: one row per task, one column per method, final return as mean ± s.e. across seeds.
 
-    :param summary: task -> method -> estimate (:func:`sb3_mib.scores.final_summary`)
+    :param summary: task -> method -> estimate (:func:`sb3_mib.experiments.scores.final_summary`)
     :param methods: column order
     :param random: task -> the estimate of a random policy's episode returns (an extra column)
     """
@@ -115,9 +115,9 @@ def iqm_table(
 ) -> str:
     """IQM of the final scores with a 95% stratified-bootstrap CI, per task and over all tasks (rliable's method).
 
-    :param summary: task -> method -> estimate (:func:`sb3_mib.scores.final_summary`)
+    :param summary: task -> method -> estimate (:func:`sb3_mib.experiments.scores.final_summary`)
     :param methods: column order
-    :param all_tasks: method -> the estimate over every task (:func:`sb3_mib.scores.all_tasks_summary`); its row is
+    :param all_tasks: method -> the estimate over every task (:func:`sb3_mib.experiments.scores.all_tasks_summary`); its row is
         written for a grid of several tasks, ``-`` for a method it lacks
     """
     rows = [
@@ -130,13 +130,13 @@ def iqm_table(
 
 
 def robustness_table(summary: dict[str, dict[str, dict[str, Estimate]]], conditions: Sequence[str]) -> str:
-    """Two Markdown tables of :func:`sb3_mib.scores.robustness_summary`, one row per task and method: mean ± s.e.
+    """Two Markdown tables of :func:`sb3_mib.experiments.scores.robustness_summary`, one row per task and method: mean ± s.e.
     across seeds of each condition and of each perturbed condition's relative return (perturbed / clean, the seeds'
     ratios), then the same columns as IQMs with their 95% stratified-bootstrap CIs. A ratio a seed lacks (clean
     score not positive) is left out, and the cell says over how many seeds it is.
 
     :param summary: task -> method -> condition -> estimate (with ``relative`` for each perturbed condition)
-    :param conditions: condition names, :data:`sb3_mib.conditions.CLEAN` first
+    :param conditions: condition names, :data:`sb3_mib.experiments.conditions.CLEAN` first
     """
     perturbed = [c for c in conditions if c != CLEAN]
     header = [

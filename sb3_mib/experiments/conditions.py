@@ -3,7 +3,7 @@
 A condition is a name and the ``gymnasium.make`` options that apply it on top of a model's own env options:
 clean observations, Gaussian white noise on the proprioception at a standard deviation, natural video
 backgrounds from the test split of a video source. The grid's zero-shot evaluation, ``python -m
-sb3_mib.evaluate`` and :class:`~sb3_mib.callbacks.RobustnessEvalCallback` all build them here.
+sb3_mib.evaluate`` and :class:`~sb3_mib.experiments.callbacks.RobustnessEvalCallback` all build them here.
 """
 
 from __future__ import annotations

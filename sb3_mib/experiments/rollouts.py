@@ -1,8 +1,8 @@
 """Rollouts for evaluation: loading a saved model to act with, its episodes under each condition, a random policy.
 
 :func:`evaluate_conditions` is the one loop over conditions: the grid's zero-shot evaluation
-(:func:`sb3_mib.grid.zero_shot_returns`), ``python -m sb3_mib.evaluate`` and
-:class:`~sb3_mib.callbacks.RobustnessEvalCallback` all run their episodes through it.
+(:func:`sb3_mib.experiments.grid.zero_shot_returns`), ``python -m sb3_mib.evaluate`` and
+:class:`~sb3_mib.experiments.callbacks.RobustnessEvalCallback` all run their episodes through it.
 """
 
 from __future__ import annotations
@@ -10,7 +10,7 @@ from __future__ import annotations
 from collections.abc import Callable, Mapping, Sequence
 from typing import TYPE_CHECKING, Any
 
-from sb3_mib.conditions import Condition
+from sb3_mib.experiments.conditions import Condition
 
 if TYPE_CHECKING:
     from stable_baselines3.common.base_class import BaseAlgorithm
@@ -111,7 +111,7 @@ def evaluate_conditions(
     ``seed``: every model meets the same episodes), or on ``envs[condition.name]``, an env kept open between calls.
 
     :param model: a loaded SB3 model.
-    :param conditions: the conditions (:func:`sb3_mib.conditions.make_conditions`).
+    :param conditions: the conditions (:func:`sb3_mib.experiments.conditions.make_conditions`).
     :param n_episodes: episodes per condition.
     :param env_id: the env id of the fresh envs.
     :param env_kwargs: the model's env options, under the condition's.

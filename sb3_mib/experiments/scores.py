@@ -1,9 +1,9 @@
 """A grid's run results as per-seed scores and curves, and their estimates: the numbers behind its reports.
 
-A run result is the dict :func:`sb3_mib.grid.run_one` returns and the grid writes as ``per_run/.../seed_<s>.json``:
+A run result is the dict :func:`sb3_mib.experiments.grid.run_one` returns and the grid writes as ``per_run/.../seed_<s>.json``:
 ``spec`` (method, task, seed, ...), ``env_steps`` and ``returns`` (each evaluation's episode returns) and, once
 evaluated zero-shot, ``zero_shot.returns`` (condition -> episode returns). A seed's score is the mean return of its
-episodes. The estimates are :func:`sb3_mib.statistics.summarize`'s; :mod:`sb3_mib.tables` and
+episodes. The estimates are :func:`sb3_mib.experiments.statistics.summarize`'s; :mod:`sb3_mib.experiments.tables` and
 :mod:`sb3_mib.plots` draw them.
 """
 
@@ -14,8 +14,8 @@ from typing import Any
 
 import numpy as np
 
-from sb3_mib.conditions import CLEAN, noise_condition_name
-from sb3_mib.statistics import Curve, Estimate, relative_returns, summarize
+from sb3_mib.experiments.conditions import CLEAN, noise_condition_name
+from sb3_mib.experiments.statistics import Curve, Estimate, relative_returns, summarize
 
 Summary = dict[str, dict[str, Estimate]]
 """task -> method -> estimate."""
@@ -99,7 +99,7 @@ def robustness_summary(
 
     :param results: run results
     :param methods: the methods to report, in order (those without zero-shot results are left out)
-    :param conditions: condition names, :data:`sb3_mib.conditions.CLEAN` first
+    :param conditions: condition names, :data:`sb3_mib.experiments.conditions.CLEAN` first
     :param reps: bootstrap resamples of the IQM's interval
     """
     summary: dict[str, dict[str, dict[str, Estimate]]] = {}

@@ -2,11 +2,11 @@
 
 The engine behind ``benchmarks/learning.py``; usable on its own to put a new method beside MIB::
 
-    from sb3_mib.grid import RunSpec, run_grid
+    from sb3_mib.experiments.grid import RunSpec, run_grid
     specs = [RunSpec("mib", "sb3_mib/HurdleWalkerWalk-v0", seed, env_steps=20_000, eval_every=4_000) for seed in (0, 1)]
     results = run_grid(specs, "grid_out")                  # one process; ray_local=2 or ray_address="auto" for Ray
 
-Each run trains one contender of :mod:`sb3_mib.baselines.registry` and evaluates it with SB3's
+Each run trains one contender of :mod:`sb3_mib.registry` and evaluates it with SB3's
 :class:`~stable_baselines3.common.callbacks.EvalCallback` (deterministic actions, on an env of its own) before
 training and then every ``eval_every`` ENVIRONMENT steps. A finished run is written as one JSON file; a grid
 that is started again skips the runs already written, and resumes a run in flight from its checkpoint (the
@@ -19,9 +19,9 @@ Every finished run is also evaluated zero-shot (:class:`ZeroShot`, the paper's r
 model, which is kept beside its result (``seed_<s>.zip``): a grid that asks for zero-shot results a run lacks
 evaluates that run's saved model, without retraining it.
 
-The results become reports below the grid: :mod:`sb3_mib.scores` (per-seed scores and their estimates),
-:mod:`sb3_mib.tables` (the paper's Tables 1 to 3 and IQM tables) and :mod:`sb3_mib.reports` (learning curves and
-the return against the noise level).
+The results become reports below the grid: :mod:`sb3_mib.experiments.scores` (per-seed scores and their estimates),
+:mod:`sb3_mib.experiments.tables` (the paper's Tables 1 to 3 and IQM tables) and
+:mod:`sb3_mib.experiments.figures` (learning curves and the return against the noise level).
 """
 
 from __future__ import annotations
@@ -40,18 +40,18 @@ from typing import Any
 import numpy as np
 import torch as th
 
-from sb3_mib.callbacks import EvalFromStart, RunCheckpoint
-from sb3_mib.conditions import Condition, make_conditions, noise_condition_name
 from sb3_mib.envs.registration import default_action_repeat
-from sb3_mib.rollouts import evaluate_conditions, load_for_evaluation
-from sb3_mib.zoo_runs import env_folder_name
+from sb3_mib.experiments.callbacks import EvalFromStart, RunCheckpoint
+from sb3_mib.experiments.conditions import Condition, make_conditions, noise_condition_name
+from sb3_mib.experiments.rollouts import evaluate_conditions, load_for_evaluation
+from sb3_mib.experiments.zoo_runs import env_folder_name
 
 
 @dataclasses.dataclass
 class RunSpec:
     """One cell of a grid.
 
-    :param method: a name of :data:`sb3_mib.baselines.registry.CONTENDERS` (``"mib"``, ``"vanilla_sac"``, ...)
+    :param method: a name of :data:`sb3_mib.registry.CONTENDERS` (``"mib"``, ``"vanilla_sac"``, ...)
     :param task: env id
     :param seed: training seed (the evaluation env is seeded with ``seed + 10_000``)
     :param env_steps: training budget in ENVIRONMENT steps (agent steps x action repeat, the paper's unit)
@@ -147,7 +147,7 @@ class ZeroShot:
         self.conditions()
 
     def conditions(self) -> list[Condition]:
-        """Clean, white noise at each level, natural backgrounds (:func:`sb3_mib.conditions.make_conditions`)."""
+        """Clean, white noise at each level, natural backgrounds (:func:`sb3_mib.experiments.conditions.make_conditions`)."""
         return make_conditions(self.noise_stds, self.background)
 
     def key(self) -> dict[str, Any]:
@@ -185,7 +185,7 @@ def load_final_model(spec: RunSpec, path: Path) -> Any:
     :param spec: the run (its method names the class)
     :param path: the ``.zip`` file
     """
-    from sb3_mib.baselines.registry import CONTENDERS
+    from sb3_mib.registry import CONTENDERS
 
     return load_for_evaluation(CONTENDERS[spec.method].algorithm, path, spec.device)
 
@@ -226,7 +226,7 @@ def run_one(
     """
     from stable_baselines3.common.vec_env import DummyVecEnv
 
-    from sb3_mib.baselines.registry import contender_kwargs, make
+    from sb3_mib.registry import contender_kwargs, make
 
     spec.check()
     repeat = spec.action_repeat

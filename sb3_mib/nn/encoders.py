@@ -2,12 +2,9 @@
 
     c_t^i = e_i(o_t^i)            image encoder, SAC-AE's conv net        (:class:`ConvEncoder`)
     c_t^p = e_p(o_t^p)            proprioception encoder, a 2-layer MLP   (:class:`VectorEncoder`)
-    j_t   = f(c_t^i, c_t^p)       fusion MLP: the features SAC's actor and critic take
-    z_t  ~ d_psi(z_t | c^i, c^p)  stochastic encoder: a diagonal Gaussian over the bottleneck
 
-:class:`MIBExtractor` holds all four, as an SB3 features extractor: ``forward`` returns ``j_t``,
-``bottleneck`` returns the mean and standard deviation of ``d_psi``. It takes any number of image and
-vector keys, so a third sensor (touch, depth) needs no new code.
+:func:`modality_encoders` builds one per key, with the checks of each key's space; MIB's fusion and bottleneck
+(:class:`~sb3_mib.mib.extractor.MIBExtractor`) and the baselines' concatenation sit on top of them.
 
 One deviation from the paper's text, on purpose: the paper says stride 1 for all four conv layers,
 but SAC-AE's code (which the paper says it uses) has stride 2 in the first; we follow SAC-AE.
@@ -24,12 +21,11 @@ import numpy as np
 import torch as th
 from gymnasium import spaces
 from stable_baselines3.common.preprocessing import is_image_space_channels_first
-from stable_baselines3.common.torch_layers import BaseFeaturesExtractor
 from torch import nn
 from torch.nn import functional as F
 
 from sb3_mib import hardware
-from sb3_mib.precision import Float32LayerNorm
+from sb3_mib.nn.precision import Float32LayerNorm
 
 
 def sac_ae_weight_init(module: nn.Module) -> None:
@@ -232,61 +228,3 @@ def modality_encoders(
             _check_vector_space(key, observation_space[key]).shape[0], feature_dim, vector_hidden_dim
         )
     return encoders
-
-
-class MIBExtractor(BaseFeaturesExtractor):
-    """The MIB model's encoders as an SB3 features extractor for Dict observations.
-
-    ``forward(obs)`` returns the joint representation ``j_t`` (``features_dim``), which SAC's actor and
-    critic take; ``bottleneck(j_t)`` returns ``(mean, std)`` of the stochastic encoder ``d_psi``.
-
-    :param observation_space: a ``spaces.Dict`` holding at least the keys named below
-    :param image_keys: keys of uint8 channel-first images, each encoded by its own :class:`ConvEncoder`;
-        ``()`` gives the paper's Non-Img ablation
-    :param vector_keys: keys of 1-D vectors (proprioception, touch, ...), each encoded by a :class:`VectorEncoder`;
-        ``()`` gives the paper's Non-Prop ablation
-    :param features_dim: size of ``j_t`` (50)
-    :param latent_dim: size of the bottleneck ``z_t`` (50)
-    :param encoder_feature_dim: size of each per-modality code ``c_t`` (50)
-    :param vector_hidden_dim: hidden width of the vector encoders (512)
-    :param fusion_hidden_dim: hidden width of the fusion MLP and the stochastic encoder (1024)
-    """
-
-    def __init__(
-        self,
-        observation_space: spaces.Dict,
-        image_keys: Sequence[str] = ("image",),
-        vector_keys: Sequence[str] = ("proprio",),
-        features_dim: int = 50,
-        latent_dim: int = 50,
-        encoder_feature_dim: int = 50,
-        vector_hidden_dim: int = 512,
-        fusion_hidden_dim: int = 1024,
-    ):
-        super().__init__(observation_space, features_dim)
-        self.encoders = modality_encoders(observation_space, image_keys, vector_keys, encoder_feature_dim, vector_hidden_dim)
-        self.image_keys, self.vector_keys = tuple(image_keys), tuple(vector_keys)
-        self.latent_dim = latent_dim
-        joint_input_dim = encoder_feature_dim * len(self.encoders)
-        self.fusion = nn.Sequential(
-            nn.Linear(joint_input_dim, fusion_hidden_dim), nn.ReLU(), nn.Linear(fusion_hidden_dim, features_dim)
-        )
-        # d_psi outputs the mean and the pre-activation of the std of the diagonal Gaussian over z_t.
-        self.stochastic = nn.Sequential(
-            nn.Linear(features_dim, fusion_hidden_dim), nn.ReLU(), nn.Linear(fusion_hidden_dim, 2 * latent_dim)
-        )
-        self.apply(sac_ae_weight_init)
-
-    def forward(self, observations: dict[str, th.Tensor]) -> th.Tensor:  # type: ignore[override]
-        """The joint representation ``j_t = f(c_t^i, c_t^p)``."""
-        codes = [encoder(observations[key]) for key, encoder in self.encoders.items()]
-        return self.fusion(th.cat(codes, dim=1))
-
-    def bottleneck(self, joint: th.Tensor) -> tuple[th.Tensor, th.Tensor]:
-        """Mean and standard deviation of ``d_psi(z_t | c_t^i, c_t^p)`` given ``j_t``.
-
-        The std is ``softplus(x - 5)``, the deep-VIB parametrisation (Alemi et al., 2017), so that z_t starts
-        nearly deterministic and the InfoNCE term can learn before the KL term widens it.
-        """
-        mean, pre_std = self.stochastic(joint).float().chunk(2, dim=1)  # fp32 under bf16: the KL and z read these
-        return mean, F.softplus(pre_std - 5.0) + 1e-6

@@ -1,7 +1,7 @@
-"""A grid's figures, from its run results: learning curves and the return against the noise level.
+"""Figures: :func:`plot` draws bands (matplotlib), and a grid's learning curves and returns against the noise level.
 
-Each composes the three rooms below it: :mod:`sb3_mib.scores` reads the curves out of the results,
-:mod:`sb3_mib.statistics` gives their mean and 95% band across seeds, :mod:`sb3_mib.plots` draws them. The tables
+A grid's figure composes three steps: :mod:`~sb3_mib.experiments.scores` reads the curves out of the results,
+:mod:`~sb3_mib.experiments.statistics` gives their mean and 95% band across seeds, :func:`plot` draws them. The tables
 compose the same way (``tables.paper_table(scores.final_summary(results), methods)``), as ``benchmarks/learning.py``
 writes them.
 """
@@ -14,14 +14,58 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from sb3_mib.plots import plot
-from sb3_mib.scores import learning_curves, noise_sweep_curves
-from sb3_mib.statistics import Curve, curve_bands
-from sb3_mib.tables import method_label
-from sb3_mib.zoo_runs import env_folder_name
+from sb3_mib.experiments.scores import learning_curves, noise_sweep_curves
+from sb3_mib.experiments.statistics import Band, Curve, curve_bands
+from sb3_mib.experiments.tables import method_label
+from sb3_mib.experiments.zoo_runs import env_folder_name
 
 if TYPE_CHECKING:
-    from sb3_mib.grid import ZeroShot
+    from sb3_mib.experiments.grid import ZeroShot
+
+
+def plot(
+    panels: dict[str, dict[str, Band]],
+    title: str,
+    output: Path,
+    references: dict[str, float] | None = None,
+    xlabel: str = "environment steps",
+    ylabels: dict[str, str] | None = None,
+    markers: bool = False,
+) -> None:
+    """Draw one panel per key of ``panels`` (mean line and 95% band per method) and save the PNG.
+
+    :param panels: panel -> method label -> its band (:func:`sb3_mib.experiments.statistics.curve_bands`)
+    :param title: the figure's title
+    :param output: the PNG file
+    :param references: label -> a return drawn as a dashed horizontal line on every panel (a random policy's)
+    :param xlabel: the x axis of every panel
+    :param ylabels: panel -> its y axis (default: episode return)
+    :param markers: mark each x of the data (a few measured levels rather than a curve)
+    """
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, len(panels), figsize=(5.5 * len(panels), 4), squeeze=False)
+    for ax, (panel, by_method) in zip(axes[0], panels.items(), strict=True):
+        for label, band in by_method.items():
+            seeds = f"{band['n_runs']} seed{'s' if band['n_runs'] > 1 else ''}"
+            (line,) = ax.plot(band["x"], band["mean"], marker="o" if markers else None, label=f"{label} ({seeds})")
+            ax.fill_between(band["x"], band["low"], band["high"], color=line.get_color(), alpha=0.25, linewidth=0)
+        for name, value in (references or {}).items():
+            ax.axhline(value, color="gray", linestyle="--", linewidth=1, label=name)
+        ax.set_xlabel(xlabel)
+        ax.set_ylabel((ylabels or {}).get(panel, "episode return"))
+        ax.set_title(title if len(panels) == 1 else panel)
+        ax.grid(alpha=0.3)
+        ax.legend()
+    if len(panels) > 1:
+        fig.suptitle(title)
+    fig.tight_layout()
+    output.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(output, dpi=120)
+    plt.close(fig)
 
 
 def _figure(folder: str | Path, prefix: str, task: str) -> Path:

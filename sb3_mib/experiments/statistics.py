@@ -144,7 +144,7 @@ def mean_and_ci(curves: Sequence[Curve], reps: int = 1000, seed: int = 0, points
 
 
 def curve_bands(panels: dict[str, dict[str, list[Curve]]], reps: int = 1000) -> dict[str, dict[str, Band]]:
-    """:func:`mean_and_ci` of every method's runs in every panel: what :func:`sb3_mib.plots.plot` draws.
+    """:func:`mean_and_ci` of every method's runs in every panel: what :func:`sb3_mib.experiments.figures.plot` draws.
 
     :param panels: panel -> method label -> each run's curve.
     :param reps: bootstrap resamples of the runs.

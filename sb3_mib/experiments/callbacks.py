@@ -8,9 +8,9 @@ and logs ``eval/<condition>/mean_reward``, ``std_reward`` and ``mean_ep_length``
 (so they reach stdout, CSV and TensorBoard), with ``eval/env_steps`` (agent steps x action repeat). Use
 it in Python (``model.learn(callback=RobustnessEvalCallback(...))``) or from rl-zoo3's YAML/``-params``::
 
-    -params callback:"[{'sb3_mib.callbacks.RobustnessEvalCallback': dict(eval_freq=10000, n_eval_episodes=5)}]"
+    -params callback:"[{'sb3_mib.experiments.callbacks.RobustnessEvalCallback': dict(eval_freq=10000, n_eval_episodes=5)}]"
 
-:class:`EvalFromStart` and :class:`RunCheckpoint` are what :func:`sb3_mib.grid.run_one` trains a grid's run with.
+:class:`EvalFromStart` and :class:`RunCheckpoint` are what :func:`sb3_mib.experiments.grid.run_one` trains a grid's run with.
 """
 
 from __future__ import annotations
@@ -29,8 +29,8 @@ from stable_baselines3.common.callbacks import BaseCallback, CheckpointCallback,
 from stable_baselines3.common.env_util import make_vec_env
 from stable_baselines3.common.vec_env import VecEnv, sync_envs_normalization
 
-from sb3_mib.conditions import Condition, make_conditions
-from sb3_mib.rollouts import evaluate_conditions
+from sb3_mib.experiments.conditions import Condition, make_conditions
+from sb3_mib.experiments.rollouts import evaluate_conditions
 
 # make_vec_env adds these itself; they are not options of the training env to copy.
 _NOT_ENV_OPTIONS = ("render_mode",)
@@ -53,7 +53,7 @@ class RobustnessEvalCallback(BaseCallback):
 
     :param eval_freq: evaluate every this many calls of the callback (agent steps per training env).
     :param n_eval_episodes: episodes per condition and evaluation.
-    :param conditions: the conditions, as :class:`~sb3_mib.conditions.Condition` objects or a dict name ->
+    :param conditions: the conditions, as :class:`~sb3_mib.experiments.conditions.Condition` objects or a dict name ->
         extra ``gym.make`` options; None: clean, white noise at ``noise_stds`` and ``background``.
     :param noise_stds: white-noise standard deviations when ``conditions`` is None (the paper gives none; 0.1 here).
     :param background: video folder or ``"noise"`` (offline source) for the natural-backgrounds condition
@@ -235,7 +235,7 @@ class ResumableCheckpointCallback(CheckpointCallback):
     checkpoint at step N holds N - 1 transitions: resuming loses that one. ``save_path`` defaults to the run
     folder (rl-zoo3's, found from the Monitor files) or the logger's folder. From rl-zoo3::
 
-        -params callback:"[{'sb3_mib.callbacks.ResumableCheckpointCallback': dict(save_freq=10000)}]"
+        -params callback:"[{'sb3_mib.experiments.callbacks.ResumableCheckpointCallback': dict(save_freq=10000)}]"
 
     :param save_freq: save every this many calls (agent steps per env)
     :param save_path: folder of the checkpoints; None for the run folder
@@ -291,7 +291,7 @@ class EvalFromStart(EvalCallback):
 
 class RunCheckpoint(BaseCallback):
     """After each evaluation (as EvalCallback's ``callback_after_eval``): the model, its replay buffer and the
-    evaluations so far, so that :func:`sb3_mib.grid.run_one` resumes an interrupted run from there.
+    evaluations so far, so that :func:`sb3_mib.experiments.grid.run_one` resumes an interrupted run from there.
 
     A checkpoint is a folder ``<folder>/current`` holding the model, the buffer and ``state.json`` (the run's
     identity, the agent steps, the evaluations, the training time). A new one is written whole into ``next/`` and
@@ -301,7 +301,7 @@ class RunCheckpoint(BaseCallback):
     checkpoint, not bit for bit as the uninterrupted run would have.
 
     :param folder: the run's checkpoint folder
-    :param identity: what makes the run the run (:meth:`sb3_mib.grid.RunSpec.identity`), recorded as ``spec``
+    :param identity: what makes the run the run (:meth:`sb3_mib.experiments.grid.RunSpec.identity`), recorded as ``spec``
     :param seconds_before: training time of the earlier segments of the run
     :param started: Unix time the run's first segment started
     """

@@ -4,7 +4,7 @@ A run folder is ``<log folder>/<algo>/<env>_<id>`` (``<env>`` the env id with ``
 number, optionally followed by ``_<uuid>``), holding the final model ``<env>.zip``, ``best_model.zip`` (the
 zoo's EvalCallback), ``<env>/args.yml`` and ``<env>/config.yml`` (the options it was trained with),
 ``evaluations.npz``, the training envs' ``*.monitor.csv`` and, with
-:class:`~sb3_mib.callbacks.RobustnessEvalCallback`, ``robustness_evaluations.npz``. ``python -m sb3_mib.evaluate``
+:class:`~sb3_mib.experiments.callbacks.RobustnessEvalCallback`, ``robustness_evaluations.npz``. ``python -m sb3_mib.evaluate``
 and ``python -m sb3_mib.plots`` find runs by the one rule of :func:`run_folders`.
 """
 
@@ -179,7 +179,9 @@ def load_curves(run_dir: Path, source: str, smooth: int = 1) -> dict[str, tuple[
     if source == "robustness":
         path = run_dir / "robustness_evaluations.npz"
         if not path.is_file():
-            raise FileNotFoundError(f"{str(path)!r} not found (train with sb3_mib.callbacks.RobustnessEvalCallback)")
+            raise FileNotFoundError(
+                f"{str(path)!r} not found (train with sb3_mib.experiments.callbacks.RobustnessEvalCallback)"
+            )
         data = np.load(path)
         steps = data["timesteps"].astype(np.float64)
         return {

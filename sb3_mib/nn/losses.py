@@ -6,7 +6,7 @@
     h(z_t, a_t, z_{t+1}) = l_delta(m_eta(z_t, a_t))^T W l_delta^-(z_{t+1})                 (Eq. "score function")
 
 The negatives N of each transition are the other B - 1 next states of the minibatch. Each loss function computes in
-float32 whatever the caller's precision (:func:`sb3_mib.precision.float32`).
+float32 whatever the caller's precision (:func:`sb3_mib.nn.precision.float32`).
 """
 
 from __future__ import annotations
@@ -14,7 +14,7 @@ from __future__ import annotations
 import torch as th
 from torch.nn import functional as F
 
-from sb3_mib.precision import float32
+from sb3_mib.nn.precision import float32
 
 
 @float32
