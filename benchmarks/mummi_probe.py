@@ -138,7 +138,8 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
 
 
 def _mummi_settings(model: MuMMISAC) -> dict[str, Any]:
-    names = ("contrastive_coef", "kl_coef", "free_nats", "contrastive_temperature", "modality_weights", "mummi_learning_rate")
+    names = ("contrastive_coef", "kl_coef", "free_nats", "contrastive_temperature", "modality_weights")
+    names += ("representation_learning_rate",)
     return {name: getattr(model, name) for name in names}
 
 

@@ -12,7 +12,7 @@ small Dict env (random actions, one seed), then takes six gradient steps (actor,
 intervals, random shift on where the contender has it). Its parameters, every optimizer's state (by role: actor,
 critic, temperature, representation) and the logged training metrics are written, or compared with the maximum
 absolute difference per contender (0.0 means bit for bit). The script imports only what both versions have (the
-registry), so the worktree runs it as it is.
+registry, wherever it lives), so the worktree runs it as it is.
 """
 
 from __future__ import annotations
@@ -92,7 +92,10 @@ def _attribute(model: object, dotted: str) -> object:
 
 def run(name: str, actor_encoder: str) -> dict[str, th.Tensor]:
     """Everything six gradient steps of ``name`` leave behind, by a stable name."""
-    from sb3_mib.registry import make
+    try:
+        from sb3_mib.registry import make
+    except ImportError:  # code from before issue 25
+        from sb3_mib.baselines.registry import make
 
     model = make(
         name,
@@ -123,7 +126,10 @@ def run(name: str, actor_encoder: str) -> dict[str, th.Tensor]:
 
 
 def collect() -> dict[str, dict[str, th.Tensor]]:
-    from sb3_mib.registry import CONTENDERS
+    try:
+        from sb3_mib.registry import CONTENDERS
+    except ImportError:  # code from before issue 25
+        from sb3_mib.baselines.registry import CONTENDERS
 
     names = [name for name, contender in CONTENDERS.items() if not getattr(contender, "env_kwargs", None)]  # 2 sensors
     return {f"{name}/{mode}": run(name, mode) for name in names for mode in ("shared", "sac_ae")}
@@ -134,6 +140,9 @@ def compare(reference: dict[str, dict[str, th.Tensor]], current: dict[str, dict[
     worst = 0.0
     for run_name in sorted(reference.keys() | current.keys()):
         old, new = reference.get(run_name), current.get(run_name)
+        if old is None:  # a method the reference's code did not have
+            print(f"{run_name:28s} new: no reference")
+            continue
         # New metrics (a new version logs more) are listed, not failed; anything the old run had must be there.
         if old is None or new is None or not old.keys() <= new.keys():
             missing = sorted(set(old or {}) - set(new or {}))

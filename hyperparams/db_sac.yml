@@ -18,10 +18,10 @@ db_sac_defaults: &db_sac
   gradient_steps: 1
   encoder_tau: 0.05           # target encoder and target projection head EMA (as MIB)
   image_pad: 4                # random shift, as MIB's pipeline (see db_sac.py)
-  db_learning_rate: 0.0001    # DB optimizer (Adam), MIB's rate
-  kl_weight: 0.1              # DB's defaults for the three terms
-  nce_weight: 0.01
-  likelihood_weight: 0.1
+  representation_learning_rate: 0.0001  # DB optimizer (Adam), MIB's rate
+  kl_coef: 0.1                # DB's defaults for the three terms
+  contrastive_coef: 0.01
+  likelihood_coef: 0.1
   callback:
     - sb3_mib.experiments.callbacks.ProgressCSVCallback
 

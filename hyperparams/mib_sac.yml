@@ -13,7 +13,7 @@ mib_sac_defaults: &mib_sac
   buffer_size: 100000
   learning_starts: 1000
   learning_rate: 0.001        # critic, actor and temperature (Adam)
-  mib_learning_rate: 0.0001   # MIB optimizer (Adam)
+  representation_learning_rate: 0.0001  # MIB optimizer (Adam)
   kl_coef: 0.0001             # the paper's alpha
   tau: 0.01                   # Q target EMA
   encoder_tau: 0.05           # target encoders and target projection head EMA

@@ -21,7 +21,7 @@ mummi_sac_defaults: &mummi_sac
   gradient_steps: 1
   encoder_tau: 0.05           # target encoder EMA (as MIB)
   image_pad: 4                # random shift, as MIB's pipeline (see mummi_sac.py)
-  mummi_learning_rate: 0.0001 # MuMMI optimizer (Adam), MIB's rate
+  representation_learning_rate: 0.0001  # MuMMI optimizer (Adam), MIB's rate
   contrastive_coef: 1.0       # weight of the InfoNCE terms (MuMMI's for images)
   kl_coef: 0.1                # weight of the KL to the prior (MuMMI's kl_scale is 1: see mummi_sac.py)
   free_nats: 3.0              # MuMMI's: the batch-mean KL is clamped from below at 3 nats

@@ -394,8 +394,8 @@ def test_zoo_registration_and_yaml(algo, algorithm, policy):
         "learning_starts",
     ]
     documented += {
-        "db_sac": ["kl_weight", "nce_weight", "likelihood_weight", "db_learning_rate"],
-        "mummi_sac": ["contrastive_coef", "mummi_learning_rate"],
+        "db_sac": ["kl_coef", "contrastive_coef", "likelihood_coef", "representation_learning_rate"],
+        "mummi_sac": ["contrastive_coef", "representation_learning_rate"],
     }.get(algo, [])
     for key in documented:
         assert getattr(model, key) == getattr(default, key), key

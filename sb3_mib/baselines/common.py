@@ -13,8 +13,9 @@ al. 2021, Algorithm 1): the target Q is the mean over ``target_augmentations`` (
 observation, and the Q loss the mean over ``q_augmentations`` (M) random shifts of the observation. K = M = 1 is
 plain SAC-AE-style SAC. Both sets of augmented copies go through the encoders as one batch.
 
-A baseline adds its representation learning through the engine's two hooks: ``_representation_loss`` (a loss on
-the step's forward pass) and ``_make_representation_optimizer`` (its Adam; DB and MuMMI).
+A baseline adds its representation learning through the engine's one hook, ``_representation_loss(step, metrics)``
+(a loss on every view of the step, :class:`~sb3_mib.engine.step.StepBatch`), and its policy's
+``representation_parameters()``, which the engine's Adam trains at ``representation_learning_rate`` (DB, MuMMI, CURL).
 
 What the actor reads is the policy's ``actor_encoder``, as for MIB: by default (``"shared"``) the critic's s_t,
 detached as a whole, so that no actor gradient reaches any encoder parameter; with ``"sac_ae"`` (SAC-AE's and

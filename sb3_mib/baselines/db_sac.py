@@ -8,9 +8,9 @@ its official code (``dynamic_bottleneck.py``), on the concatenated codes s_t of 
     p(s' | Z_t)          generative network: a Gaussian with learned mean and one learned std (at least 0.1)
     s_{t+1}^-            the next codes from the EMA target encoder (no gradient)
 
-    L_DB = w_kl * KL( q(Z_t | s_t, a_t) || N(0, I) )                       (compress s_t, a_t)
-         + w_nce * InfoNCE( l(s'~p(.|Z_t)), l^-(s_{t+1}^-) ; W )            (predict s_{t+1}: contrastive)
-         - w_l2 * log p(s_{t+1}^- | Z_t)                                   (predict s_{t+1}: Gaussian likelihood)
+    L_DB = kl_coef * KL( q(Z_t | s_t, a_t) || N(0, I) )                          (compress s_t, a_t)
+         + contrastive_coef * InfoNCE( l(s'~p(.|Z_t)), l^-(s_{t+1}^-) ; W )      (predict s_{t+1}: contrastive)
+         - likelihood_coef * log p(s_{t+1}^- | Z_t)                             (predict s_{t+1}: Gaussian likelihood)
 
 with l / l^- DB's projection head (Linear, LayerNorm, ReLU, Linear, LayerNorm) and its EMA copy, and the
 score ``l(.)^T W l^-(.)`` (rows shifted by their maximum, temperature 1). Weights are DB's defaults (KL 0.1,
@@ -39,6 +39,7 @@ from torch import nn
 from torch.nn import functional as F
 
 from sb3_mib.baselines.common import ConcatPolicy, ConcatSAC
+from sb3_mib.engine.step import StepBatch, accepts_old_names
 from sb3_mib.nn import losses
 from sb3_mib.nn.encoders import sac_ae_weight_init
 from sb3_mib.nn.precision import Float32LayerNorm
@@ -120,54 +121,45 @@ class DBSAC(ConcatSAC):
 
     :param policy: the policy (``"DBPolicy"``)
     :param env: the training env
-    :param kl_weight: weight of the KL term (DB: 0.1)
-    :param nce_weight: weight of the InfoNCE term (DB: 0.01)
-    :param likelihood_weight: weight of the Gaussian negative log-likelihood of the next codes (DB's "L2" term, 0.1)
-    :param db_learning_rate: learning rate of the DB optimizer (Adam; 1e-4, MIB's)
+    :param kl_coef: weight of the KL term (DB: 0.1)
+    :param contrastive_coef: weight of the InfoNCE term (DB: 0.01)
+    :param likelihood_coef: weight of the Gaussian negative log-likelihood of the next codes (DB's "L2" term, 0.1)
     :param image_pad: random-shift padding in pixels (4)
-    :param kwargs: :class:`~sb3_mib.baselines.common.ConcatSAC`'s other arguments
+    :param kwargs: :class:`~sb3_mib.baselines.common.ConcatSAC`'s other arguments (``representation_learning_rate``:
+        the DB optimizer's, 1e-4, MIB's)
+
+    The weights' names before issue 25, ``kl_weight``, ``nce_weight`` and ``likelihood_weight``, are accepted, and
+    ``db_learning_rate`` for the learning rate.
     """
 
     policy_aliases: ClassVar[dict[str, type[BasePolicy]]] = {"DBPolicy": DBPolicy}
     engine_policy = DBPolicy
     policy: DBPolicy  # type: ignore[assignment]
 
+    @accepts_old_names(kl_weight="kl_coef", nce_weight="contrastive_coef", likelihood_weight="likelihood_coef")
     def __init__(
         self,
         policy: str | type[DBPolicy],
         env: GymEnv | str,
-        kl_weight: float = 0.1,
-        nce_weight: float = 0.01,
-        likelihood_weight: float = 0.1,
-        db_learning_rate: float = 1e-4,
+        kl_coef: float = 0.1,
+        contrastive_coef: float = 0.01,
+        likelihood_coef: float = 0.1,
         image_pad: int = 4,
         **kwargs: Any,
     ):
-        if min(kl_weight, nce_weight, likelihood_weight) < 0:
-            raise ValueError(f"DB's loss weights must be >= 0, got {kl_weight}, {nce_weight}, {likelihood_weight}.")
-        self.kl_weight, self.nce_weight, self.likelihood_weight = kl_weight, nce_weight, likelihood_weight
-        self.db_learning_rate = db_learning_rate
+        if min(kl_coef, contrastive_coef, likelihood_coef) < 0:
+            raise ValueError(f"DB's loss weights must be >= 0, got {kl_coef}, {contrastive_coef}, {likelihood_coef}.")
+        self.kl_coef, self.contrastive_coef, self.likelihood_coef = kl_coef, contrastive_coef, likelihood_coef
         super().__init__(policy, env, image_pad=image_pad, **kwargs)
 
-    def _make_representation_optimizer(self) -> th.optim.Optimizer:
-        return th.optim.Adam(self.policy.representation_parameters(), lr=self.db_learning_rate)
-
-    def _representation_loss(
-        self,
-        features: th.Tensor,
-        actions: th.Tensor,
-        next_inputs: dict[str, th.Tensor],
-        next_target_features: th.Tensor,
-        metrics: dict[str, th.Tensor],
-    ) -> th.Tensor:
+    def _representation_loss(self, step: StepBatch, metrics: dict[str, th.Tensor]) -> th.Tensor:
         """The DB loss of the module docstring on one minibatch (the first augmented copy of the next observations)."""
         policy = self.policy
-        batch = actions.shape[0]
         with th.no_grad():
-            next_codes = next_target_features[:batch]  # the target encoder's s_{t+1}^- (first shifted copy)
+            next_codes = step.next_target_features[: step.batch_size]  # the target encoder's s_{t+1}^- (first copy)
             keys = policy.projection_head_target(next_codes)
         # The distributions' parameters in fp32 (under bf16 too): the KL, the samples and the likelihood read them.
-        mean, pre_std = policy.transition(th.cat([features, actions], dim=1)).float().chunk(2, dim=1)
+        mean, pre_std = policy.transition(th.cat([step.first_features, step.actions], dim=1)).float().chunk(2, dim=1)
         std = F.softplus(pre_std).clamp(min=1e-3)
         latent = mean + std * th.randn_like(std)
         predicted_mean = policy.generative(latent).float()
@@ -178,7 +170,7 @@ class DBSAC(ConcatSAC):
         kl = losses.kl_to_standard_normal(mean, std).mean()
         info_nce = losses.info_nce_from_scores(scores)
         nll = -th.distributions.Normal(predicted_mean, predicted_std).log_prob(next_codes).sum(dim=1).mean()
-        loss = self.kl_weight * kl + self.nce_weight * info_nce + self.likelihood_weight * nll
+        loss = self.kl_coef * kl + self.contrastive_coef * info_nce + self.likelihood_coef * nll
         for name, value in (("db_kl", kl), ("db_info_nce", info_nce), ("db_nll", nll), ("db_loss", loss)):
             metrics[name] = value.detach()
         metrics["db_info_nce_accuracy"] = losses.contrastive_accuracy(scores.detach())

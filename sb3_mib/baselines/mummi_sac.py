@@ -107,6 +107,7 @@ from torch import nn
 from torch.nn import functional as F
 
 from sb3_mib.baselines.common import ConcatExtractor, ConcatPolicy, ConcatSAC
+from sb3_mib.engine.step import StepBatch
 from sb3_mib.nn import losses
 from sb3_mib.nn.encoders import sac_ae_weight_init
 from sb3_mib.nn.precision import float32
@@ -364,9 +365,9 @@ class MuMMISAC(ConcatSAC):
     :param contrastive_temperature: divides the kernel's squared distances between unit codes (0.2)
     :param modality_weights: per-key weights of the InfoNCE terms, on top of ``contrastive_coef``; keys left out
         weigh 1 (MuMMI: 0.001 for touch)
-    :param mummi_learning_rate: learning rate of the MuMMI optimizer (Adam; 1e-4, MIB's)
     :param image_pad: random-shift padding in pixels (4)
-    :param kwargs: :class:`~sb3_mib.baselines.common.ConcatSAC`'s other arguments
+    :param kwargs: :class:`~sb3_mib.baselines.common.ConcatSAC`'s other arguments (``representation_learning_rate``:
+        the MuMMI optimizer's, 1e-4, MIB's; ``mummi_learning_rate``, its old name, is accepted)
     """
 
     policy_aliases: ClassVar[dict[str, type[BasePolicy]]] = {"MuMMIPolicy": MuMMIPolicy}
@@ -382,7 +383,6 @@ class MuMMISAC(ConcatSAC):
         free_nats: float = 3.0,
         contrastive_temperature: float = 0.2,
         modality_weights: Mapping[str, float] | None = None,
-        mummi_learning_rate: float = 1e-4,
         image_pad: int = 4,
         **kwargs: Any,
     ):
@@ -397,7 +397,6 @@ class MuMMISAC(ConcatSAC):
         self.contrastive_coef, self.kl_coef, self.free_nats = contrastive_coef, kl_coef, free_nats
         self.contrastive_temperature = contrastive_temperature
         self.modality_weights = None if modality_weights is None else dict(modality_weights)
-        self.mummi_learning_rate = mummi_learning_rate
         super().__init__(policy, env, image_pad=image_pad, **kwargs)
 
     def _setup_model(self) -> None:
@@ -409,30 +408,19 @@ class MuMMISAC(ConcatSAC):
                 f"the experts are {list(self.policy.encoder.modality_keys)}."
             )
 
-    def _make_representation_optimizer(self) -> th.optim.Optimizer:
-        return th.optim.Adam(self.policy.representation_parameters(), lr=self.mummi_learning_rate)
-
     def _modality_weight(self, key: str) -> float:
         return 1.0 if self.modality_weights is None else float(self.modality_weights.get(key, 1.0))
 
-    def _representation_loss(
-        self,
-        features: th.Tensor,
-        actions: th.Tensor,
-        next_inputs: dict[str, th.Tensor],
-        next_target_features: th.Tensor,
-        metrics: dict[str, th.Tensor],
-    ) -> th.Tensor:
+    def _representation_loss(self, step: StepBatch, metrics: dict[str, th.Tensor]) -> th.Tensor:
         """MuMMI's loss of the module docstring on one minibatch: the KL of q(s_{t+1} | o_{t+1}) to
         p(s_{t+1} | s_t, a_t) with free nats, and per modality the InfoNCE of g(s_{t+1}) against mu_m(o_{t+1}).
 
-        ``features`` are the critic's s_t (a sample in training mode); o_{t+1} (its first shifted copy) goes through
-        the online encoder once more, with gradient, for the posterior, its sample and the experts' means.
+        The step's first features are the critic's s_t (a sample in training mode); o_{t+1} (its first shifted copy)
+        goes through the online encoder once more, with gradient, for the posterior, its sample and the experts' means.
         """
         policy, encoder = self.policy, self.policy.encoder
-        batch = actions.shape[0]
-        next_state = encoder.infer({key: value[:batch] for key, value in next_inputs.items()})
-        prior_mean, prior_std = policy.prior_distribution(features, actions)
+        next_state = encoder.infer(step.first_next_inputs())
+        prior_mean, prior_std = policy.prior_distribution(step.first_features, step.actions)
         kl = gaussian_kl(next_state.mean, next_state.std, prior_mean, prior_std).mean()
         loss = self.kl_coef * kl.clamp(min=self.free_nats)  # MuMMI's tf.maximum(mean KL, free_nats)
         queries = policy.contrastive_queries(encoder.sample(next_state.mean, next_state.std))

@@ -73,7 +73,8 @@ class StepLoopSAC(SB3SAC):
         precision: str = "fp32",
         **kwargs: Any,
     ):
-        self.precision = check_precision(precision)  # the request until _setup_model resolves it
+        # The request, resolved for the device by _setup_model (written past the property: there is no device yet).
+        self.__dict__["requested_precision"] = self.__dict__["precision"] = check_precision(precision)
         self.actor_update_interval = actor_update_interval
         self.initial_burst = initial_burst
         self.compile = compile
@@ -93,6 +94,18 @@ class StepLoopSAC(SB3SAC):
         """Whether this loop's ``train()`` trains the policy (else SB3's SAC does)."""
         return True
 
+    @property
+    def precision(self) -> str:
+        """The precision the steps run in (``"fp32"`` or ``"bf16"``). Setting it is a new request (``"auto"`` too),
+        resolved for this device at once; the model saves and loads with it."""
+        return self.__dict__["precision"]
+
+    @precision.setter
+    def precision(self, value: str) -> None:
+        self.__dict__["requested_precision"] = check_precision(value)
+        self._resolve_precision()
+        self._compiled_update = None  # a compiled step runs in the precision it was traced in
+
     def _resolve_precision(self) -> None:
         """Resolve the requested precision for this machine: when the model is built, and again when it is loaded (a
         model saved with ``"auto"`` on an AMX CPU trains in fp32 when loaded on an AVX2 one)."""
@@ -102,7 +115,7 @@ class StepLoopSAC(SB3SAC):
             precision, reason = "fp32", "precision='auto': SB3's own train() runs this policy"
         else:
             precision, reason = hardware.resolve_precision(request, self.device)
-        self.requested_precision, self.precision = request, precision
+        self.__dict__["requested_precision"], self.__dict__["precision"] = request, precision
         if self.verbose >= 1:
             print(f"Using {precision} precision ({reason})")
 

@@ -9,17 +9,18 @@ SAC. One gradient step (:meth:`SharedEncoderSAC._update`), in the order of SAC-A
    ``target_augmentations`` (K) copies of each (1 and 1 but for DrQ);
 2. the soft TD target, from the target encoder and the target Q networks, averaged over the K copies;
 3. the critic loss (the sum of both Q networks' MSE, averaged over the M copies) and the method's representation
-   loss (:meth:`~SharedEncoderSAC._representation_loss`), both on the step's one forward pass of the encoder, whose
-   gradients are taken before any optimizer steps; the critic's step;
+   loss (:meth:`~SharedEncoderSAC._representation_loss`, given every view of the step as one
+   :class:`~sb3_mib.engine.step.StepBatch`), both on the step's one forward pass of the encoder, whose gradients are
+   taken before any optimizer steps; the critic's step;
 4. every ``actor_update_interval`` steps the actor and the temperature (SAC-AE's temperature loss), on the
    encoder as the critic's step left it (one more forward pass, without gradient);
 5. the representation optimizer's step;
 6. every ``target_update_interval`` steps the EMAs: the Q networks at ``tau``, the encoder and the method's
    target heads at ``encoder_tau``.
 
-A method subclasses it with its policy (:attr:`~SharedEncoderSAC.engine_policy`), its representation loss and its
-optimizer (:meth:`~SharedEncoderSAC._make_representation_optimizer`); the optimizer is saved as
-``representation_optimizer`` whatever the method.
+A method subclasses it with its policy (:attr:`~SharedEncoderSAC.engine_policy`) and its representation loss; the
+engine gives that loss one Adam over the policy's ``representation_parameters()`` at ``representation_learning_rate``,
+saved as ``representation_optimizer`` whatever the method.
 
 Defaults are the paper's (Table A.1 and the SAC-AE settings it inherits), not SB3's: lr 1e-3, buffer 100K, 1000
 random steps, batch 128, Q target EMA 0.01 and encoder EMA 0.05 every 2 gradient steps, actor and temperature
@@ -46,6 +47,7 @@ from sb3_mib import hardware
 from sb3_mib.engine.buffers import FrameStackReplayBuffer
 from sb3_mib.engine.loop import StepLoopSAC
 from sb3_mib.engine.policies import SharedEncoderPolicy
+from sb3_mib.engine.step import StepBatch, accepts_old_names
 from sb3_mib.nn.augment import random_shift
 from sb3_mib.nn.precision import compute_dtype
 
@@ -54,6 +56,16 @@ __all__ = ["SharedEncoderSAC"]
 
 # What the representation optimizer was saved as before the engine gave it one name (MIB's; DB's and MuMMI's).
 _OLD_OPTIMIZER_NAMES = ("mib_optimizer", "auxiliary_optimizer")
+# The representation's learning rate had one name per method before issue 25.
+_OLD_RATE_NAMES = ("mib_learning_rate", "db_learning_rate", "mummi_learning_rate")
+
+
+def old_names(cls: type) -> dict[str, str]:
+    """Old attribute or argument name -> its name now, for ``cls`` and its bases (:func:`accepts_old_names`)."""
+    names = {old: "representation_optimizer" for old in _OLD_OPTIMIZER_NAMES}
+    for klass in reversed(cls.__mro__):
+        names.update(getattr(klass.__dict__.get("__init__"), "_old_names", {}))
+    return names
 
 
 def _repeat(tensor: th.Tensor, copies: int) -> th.Tensor:
@@ -92,6 +104,10 @@ class SharedEncoderSAC(StepLoopSAC):
         capability 8.0 or more, a CPU with AMX-BF16 or AVX512-BF16) and fp32 elsewhere, resolved when the model is built
         and again when it is loaded; an explicit ``"bf16"`` where it is only emulated warns once. ``model.precision``
         is the resolved value; both are saved with the model; ``load(path, precision="fp32")`` overrides them.
+    :param representation_learning_rate: learning rate of the representation optimizer (Adam; 1e-4, MIB's, for every
+        method that has a representation loss; constant: SB3's ``learning_rate`` schedule drives the actor, the critic
+        and the temperature only). Its old names ``mib_learning_rate``, ``db_learning_rate`` and
+        ``mummi_learning_rate`` are accepted.
     :param target_update_interval: update the target networks every this many gradient steps. Default: 2 (the
         paper's) with the engine's policies, whose ``train()`` counts gradient steps across calls; 1 (SB3's) with
         other policies, since SB3's ``train()`` counts within each call, where any interval acts as 1 at
@@ -113,6 +129,8 @@ class SharedEncoderSAC(StepLoopSAC):
     target_augmentations: int = 1
     q_augmentations: int = 1
     representation_optimizer: th.optim.Optimizer | None
+    # The representation's Adam as the fused kernel (MIB's since it was written; the baselines' the foreach one).
+    fused_representation_adam: ClassVar[bool] = False
     # Views of the policy's parameters, rebuilt by _setup_model: what each optimizer steps and each EMA moves.
     _q_params: list[th.Tensor]
     _q_target_params: list[th.Tensor]
@@ -122,6 +140,7 @@ class SharedEncoderSAC(StepLoopSAC):
     _actor_params: list[th.Tensor]
     _representation_params: list[th.Tensor]
 
+    @accepts_old_names(**dict.fromkeys(_OLD_RATE_NAMES, "representation_learning_rate"))
     def __init__(
         self,
         policy: str | type[SACPolicy],
@@ -157,6 +176,7 @@ class SharedEncoderSAC(StepLoopSAC):
         image_pad: int = 4,
         compile: bool | dict[str, Any] = False,
         precision: str = "fp32",
+        representation_learning_rate: float = 1e-4,
         _init_setup_model: bool = True,
     ):
         if not 0.0 < encoder_tau <= 1.0:
@@ -165,8 +185,11 @@ class SharedEncoderSAC(StepLoopSAC):
             raise ValueError(f"image_pad must be >= 0 pixels, got {image_pad}.")
         if actor_update_interval < 1 or (target_update_interval is not None and target_update_interval < 1):
             raise ValueError("actor_update_interval and target_update_interval must be >= 1.")
+        if representation_learning_rate <= 0:
+            raise ValueError(f"representation_learning_rate must be > 0, got {representation_learning_rate}.")
         self.encoder_tau = encoder_tau
         self.image_pad = image_pad
+        self.representation_learning_rate = representation_learning_rate
         self.representation_optimizer = None
         self._scaled_keys: frozenset[str] | None = None  # the image keys _preprocess scales to [0, 1]
         super().__init__(
@@ -233,7 +256,17 @@ class SharedEncoderSAC(StepLoopSAC):
         self.replay_buffer_class = FrameStackReplayBuffer
         self.replay_buffer_kwargs = {"frame_stack": int(frame_stacks[0]), **self.replay_buffer_kwargs}
 
+    def __getattr__(self, name: str) -> Any:
+        # Only for names not found otherwise: the old names of attributes (``model.mib_optimizer``).
+        new = old_names(type(self)).get(name)
+        if new is None:
+            raise AttributeError(f"{type(self).__name__!r} object has no attribute {name!r}")
+        return getattr(self, new)
+
     def _setup_model(self) -> None:
+        for old, new in old_names(type(self)).items():  # a model saved under the old names
+            if old in self.__dict__:
+                self.__dict__[new] = self.__dict__.pop(old)
         self._resolve_precision()  # again on load: the loading machine's "auto"
         if self.precision != "fp32" and not self._engine_trains:
             raise ValueError(
@@ -266,31 +299,37 @@ class SharedEncoderSAC(StepLoopSAC):
         self._encoder_target_params = [p for _, target in policy.ema_pairs() for p in target.parameters()]
         self._critic_params = [p for group in policy.critic.optimizer.param_groups for p in group["params"]]
         self._actor_params = [p for group in policy.actor.optimizer.param_groups for p in group["params"]]
+        self._rebuild_representation_optimizer()
+
+    def _rebuild_representation_optimizer(self) -> None:
+        """(Re)build the representation optimizer, when the model is set up or a switch turns the loss on or off."""
         self.representation_optimizer = self._make_representation_optimizer()
         optimizer = self.representation_optimizer
         self._representation_params = [p for group in optimizer.param_groups for p in group["params"]] if optimizer else []
+        self._compiled_update = None  # the compiled step steps the optimizers it was built with
+        self._compiled_adams = {}
+
+    @property
+    def _trains_representation(self) -> bool:
+        """Whether the method's representation loss is on (MIB's Non-Loss turns it off)."""
+        return True
 
     def _make_representation_optimizer(self) -> th.optim.Optimizer | None:
-        """The optimizer of the method's representation loss over ``policy.representation_parameters()``; None: the
-        method has none (the critic alone trains the encoder)."""
-        return None
+        """Adam over ``policy.representation_parameters()`` at ``representation_learning_rate``; None when the
+        method has no representation loss (the critic alone trains the encoder)."""
+        parameters = list(self.policy.representation_parameters())
+        if not parameters or not self._trains_representation:
+            return None
+        return th.optim.Adam(parameters, lr=self.representation_learning_rate, fused=self.fused_representation_adam or None)
 
     # One gradient step.
 
-    def _representation_loss(
-        self,
-        features: th.Tensor,
-        actions: th.Tensor,
-        next_inputs: dict[str, th.Tensor],
-        next_target_features: th.Tensor,
-        metrics: dict[str, th.Tensor],
-    ) -> th.Tensor | None:
+    def _representation_loss(self, step: StepBatch, metrics: dict[str, th.Tensor]) -> th.Tensor | None:
         """The method's representation loss on one minibatch, minimised by ``representation_optimizer``; None: none.
 
-        :param features: the online encoder's features of the (first shifted copy of the) observations, with gradient
-        :param actions: the minibatch's actions
-        :param next_inputs: the K shifted, preprocessed copies of the next observations, stacked along the batch
-        :param next_target_features: the target encoder's features of ``next_inputs`` (no gradient)
+        :param step: every view of the step (:class:`~sb3_mib.engine.step.StepBatch`): the observations, their shifted
+            copies and the online features of them (with gradient), the next observations' copies and their target
+            features, the actions, rewards and dones
         :param metrics: where to put the loss's terms to log (name -> 0-d tensor)
         """
         return None
@@ -373,8 +412,17 @@ class SharedEncoderSAC(StepLoopSAC):
         # SAC-AE's critic loss (the sum over the Q networks of their MSE), averaged over the M copies (DrQ).
         critic_loss = (current_q - _repeat(target_q, n_q)).pow(2).mean(dim=0).sum()
         metrics["critic_loss"] = critic_loss.detach()
-        first = features[:batch]  # the first shifted copy also feeds the representation loss and the actor
-        representation_loss = self._representation_loss(first, data.actions, next_inputs, next_target_features, metrics)
+        step = StepBatch(
+            data.observations,  # type: ignore[arg-type]
+            inputs,
+            features,
+            next_inputs,
+            next_target_features,
+            data.actions,
+            data.rewards,
+            data.dones,
+        )
+        representation_loss = self._representation_loss(step, metrics) if self.representation_optimizer is not None else None
         # Both gradients before either step, so that each Adam gets its own loss's gradient (SAC-AE's separate
         # encoder updates); the critic's steps now, the representation's after the actor's.
         critic_grads = th.autograd.grad(critic_loss, self._critic_params, retain_graph=representation_loss is not None)
@@ -458,7 +506,8 @@ class SharedEncoderSAC(StepLoopSAC):
             _, params, _ = load_from_zip_file(load_path_or_dict, device=device, load_data=False)
         for old_name in _OLD_OPTIMIZER_NAMES:
             if old_name in params:
-                state = params.pop(old_name)
-                if self.representation_optimizer is not None:  # MIB's Non-Loss saved an Adam that never stepped
-                    params["representation_optimizer"] = state
+                params["representation_optimizer"] = params.pop(old_name)
+        if self.representation_optimizer is None:
+            # Non-Loss saved an Adam that never stepped; a model whose loss was switched off saved the one it had.
+            params.pop("representation_optimizer", None)
         super().set_parameters(params, exact_match=exact_match, device=device)

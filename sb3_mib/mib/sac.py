@@ -28,6 +28,7 @@ from stable_baselines3.common.type_aliases import GymEnv
 from stable_baselines3.sac.policies import SACPolicy
 
 from sb3_mib.engine.sac import SharedEncoderSAC
+from sb3_mib.engine.step import StepBatch
 from sb3_mib.mib.policies import MIBPolicy, building_for_mib
 from sb3_mib.nn import losses
 
@@ -43,8 +44,9 @@ class SAC(SharedEncoderSAC):
     :param env: the training env
     :param kl_coef: the paper's alpha, weight of the KL upper bound of I(z_t; c_t^p, c_t^i); 0 is the Non-KL ablation
     :param mib_loss: train the MIB objective; False is the Non-Loss ablation (encoders trained by the critic only)
-    :param mib_learning_rate: learning rate of the MIB optimizer (Adam; 1e-4, constant: SB3's ``learning_rate``
-        schedule drives the actor, the critic and the temperature only)
+    :param representation_learning_rate: learning rate of the MIB optimizer (Adam; 1e-4, constant: SB3's
+        ``learning_rate`` schedule drives the actor, the critic and the temperature only); ``mib_learning_rate``, its
+        old name, is accepted
     :param kwargs: the engine's (and SB3's SAC's) other arguments
 
     With ``"MIBPolicy"`` and an env that exposes ``frame_stack`` (all sb3-mib tasks), the replay buffer defaults
@@ -54,6 +56,7 @@ class SAC(SharedEncoderSAC):
 
     policy_aliases: ClassVar[dict[str, type[BasePolicy]]] = {**SB3SAC.policy_aliases, "MIBPolicy": MIBPolicy}
     engine_policy = MIBPolicy
+    fused_representation_adam = True
     policy: MIBPolicy  # type: ignore[assignment]
 
     def __init__(
@@ -62,15 +65,38 @@ class SAC(SharedEncoderSAC):
         env: GymEnv | str,
         kl_coef: float = 1e-4,
         mib_loss: bool = True,
-        mib_learning_rate: float = 1e-4,
         **kwargs: Any,
     ):
-        if kl_coef < 0:
-            raise ValueError(f"kl_coef (the paper's alpha) must be >= 0, got {kl_coef}; use 0 for the Non-KL ablation.")
         self.kl_coef = kl_coef
         self.mib_loss = mib_loss
-        self.mib_learning_rate = mib_learning_rate
         super().__init__(policy, env, **kwargs)
+
+    @property
+    def kl_coef(self) -> float:
+        """The paper's alpha; set it at any time (0 is Non-KL): the next step and a saved model use it."""
+        return self.__dict__["kl_coef"]
+
+    @kl_coef.setter
+    def kl_coef(self, value: float) -> None:
+        if value < 0:
+            raise ValueError(f"kl_coef (the paper's alpha) must be >= 0, got {value}; use 0 for the Non-KL ablation.")
+        self.__dict__["kl_coef"] = float(value)
+
+    @property
+    def mib_loss(self) -> bool:
+        """Whether the MIB objective trains (False is Non-Loss). Switching it builds or drops the MIB optimizer at once,
+        so that training, saving and loading all see the switch (a fresh Adam when it is turned back on)."""
+        return self.__dict__["mib_loss"]
+
+    @mib_loss.setter
+    def mib_loss(self, value: bool) -> None:
+        self.__dict__["mib_loss"] = bool(value)
+        if self.__dict__.get("policy") is not None and self._engine_trains:
+            self._rebuild_representation_optimizer()
+
+    @property
+    def _trains_representation(self) -> bool:
+        return self.mib_loss
 
     @property
     def is_mib(self) -> bool:
@@ -84,30 +110,16 @@ class SAC(SharedEncoderSAC):
         finally:
             building_for_mib.reset(token)
 
-    def _make_representation_optimizer(self) -> th.optim.Optimizer | None:
-        if not self.mib_loss:
-            return None  # Non-Loss: the critic alone trains the encoders
-        return th.optim.Adam(self.policy.representation_parameters(), lr=self.mib_learning_rate, fused=True)
-
-    def _representation_loss(
-        self,
-        features: th.Tensor,
-        actions: th.Tensor,
-        next_inputs: dict[str, th.Tensor],
-        next_target_features: th.Tensor,
-        metrics: dict[str, th.Tensor],
-    ) -> th.Tensor | None:
-        """The MIB objective of Eq. "loss" on one minibatch: ``features`` is j_t, ``next_target_features`` the target
-        encoder's j_{t+1}; records its terms in ``metrics``."""
-        if not self.mib_loss:
-            return None
+    def _representation_loss(self, step: StepBatch, metrics: dict[str, th.Tensor]) -> th.Tensor:
+        """The MIB objective of Eq. "loss" on one minibatch: j_t is the step's features of o_t, j_{t+1} the target
+        encoder's of o_{t+1}; records its terms in ``metrics``."""
         policy = self.policy
-        mean, std = policy.encoder.bottleneck(features)
+        mean, std = policy.encoder.bottleneck(step.first_features)
         z = mean + std * th.randn_like(std)  # reparameterisation trick
         with th.no_grad():
-            next_mean, next_std = policy.target_encoder.bottleneck(next_target_features)
+            next_mean, next_std = policy.target_encoder.bottleneck(step.next_target_features)
             keys = policy.projection_head_target(next_mean + next_std * th.randn_like(next_std))
-        queries = policy.projection_head(policy.prediction_head(th.cat([z, actions], dim=1)))
+        queries = policy.projection_head(policy.prediction_head(th.cat([z, step.actions], dim=1)))
         scores = losses.bilinear_scores(queries, keys, policy.score_weight)
         kl = losses.kl_to_standard_normal(mean, std)
         info_nce = losses.info_nce_from_scores(scores)
