@@ -200,6 +200,10 @@ METHODS: dict[str, Method] = {
         search_space={"contrastive_coef": LogUniform(1e-2, 10.0), **REPRESENTATION_RATE},
         shrink=("features_extractor_kwargs.expert_hidden_dim",),
     ),
+    # Beyond the paper's tables (issue 25): CURL, cited by the paper, a same-step contrast of two views.
+    "curl_sac": Method(
+        "sb3_mib.baselines.curl_sac:CURLSAC", {"policy": "CURLPolicy"}, "CURL", "curl_sac", search_space=REPRESENTATION_RATE
+    ),
 }
 CONTENDERS = METHODS  # the name before issue 25
 

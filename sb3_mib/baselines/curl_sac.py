@@ -1,0 +1,101 @@
+"""CURL (Laskin, Srinivas & Abbeel, ICML 2020, "CURL: Contrastive Unsupervised Representations for Reinforcement
+Learning"; the seed paper cites it), on the concatenated image and proprio codes of the paper's baselines.
+
+CURL trains the image encoder with a contrast between two random augmentations of the SAME observation: the anchor
+through the online encoder, the positive through its momentum (EMA) copy, scored bilinearly, the other observations of
+the minibatch as negatives (its ``curl_sac.py``: ``compute_logits``, ``update_cpc``):
+
+    q_b = e(aug_1(o_t^b))          the anchor: the image codes of the step's first shifted copy, with gradient
+    k_l = e^-(aug_2(o_t^l))        the positive and negatives: an independent shift through the target encoder
+    h[b, l] = q_b^T W k_l - max_l' q_b^T W k_l'          W learned, the rows shifted by their maximum
+    L_CURL = cross_entropy(h, labels = b)                the diagonal is the positive
+
+Only the image codes are contrasted: the proprio vector is the same in both views (no augmentation touches it), so a
+contrast over it would be solved by copying. The critic trains every encoder as in the other baselines; the CURL loss
+trains the image encoders and W with the engine's representation Adam.
+
+Where we differ from CURL's code: random shift (pad 4) instead of random crop (both DrQ-style translations; shift is
+the project's augmentation, and the anchor is the critic's own shifted copy, as CURL's anchor is the critic's crop);
+the loss's gradient comes from the step's one forward pass, before the critic's step (the engine's order, as MIB's),
+where CURL runs a fresh pass after the actor's step; the representation learning rate is MIB's 1e-4 (as DB's and
+MuMMI's here; CURL's ``encoder_lr`` is 1e-3); the EMA of the target encoder is the engine's 0.05 (CURL's 0.05 too).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+from typing import Any, ClassVar
+
+import torch as th
+from gymnasium import spaces
+from stable_baselines3.common.policies import BasePolicy
+from stable_baselines3.common.type_aliases import GymEnv, Schedule
+from torch import nn
+
+from sb3_mib.baselines.common import ConcatPolicy, ConcatSAC
+from sb3_mib.engine.step import StepBatch
+from sb3_mib.nn import losses
+
+
+class CURLPolicy(ConcatPolicy):
+    """:class:`~sb3_mib.baselines.common.ConcatPolicy` plus CURL's bilinear weight W over the image codes.
+
+    :param observation_space: as :class:`~sb3_mib.baselines.common.ConcatPolicy`
+    :param action_space: as :class:`~sb3_mib.baselines.common.ConcatPolicy`
+    :param lr_schedule: as :class:`~sb3_mib.baselines.common.ConcatPolicy`
+    :param kwargs: :class:`~sb3_mib.baselines.common.ConcatPolicy`'s other arguments
+    """
+
+    def __init__(self, observation_space: spaces.Space, action_space: spaces.Box, lr_schedule: Schedule, **kwargs: Any):
+        super().__init__(observation_space, action_space, lr_schedule, **kwargs)
+
+    def _build(self, lr_schedule: Schedule) -> None:
+        super()._build(lr_schedule)
+        if not self.encoder.image_keys:
+            raise ValueError("CURL contrasts two views of the images: image_keys=() leaves it nothing to contrast.")
+        # The extractor concatenates equal-sized codes, image keys first.
+        code_dim = self.encoder.features_dim // len(self.encoder.encoders)
+        self.image_code_dim = code_dim * len(self.encoder.image_keys)
+        self.score_weight = nn.Parameter(th.rand(self.image_code_dim, self.image_code_dim))  # CURL's W init
+
+    def target_image_codes(self, inputs: dict[str, th.Tensor]) -> th.Tensor:
+        """The target encoder's image codes of preprocessed ``inputs``, concatenated, ``[B, image_code_dim]``."""
+        encoders = self.target_encoder.encoders
+        return th.cat([encoders[key](inputs[key]) for key in self.encoder.image_keys], dim=1)
+
+    def representation_parameters(self) -> Iterator[nn.Parameter]:
+        """What the CURL loss trains: the image encoders and W."""
+        for key in self.encoder.image_keys:
+            yield from self.encoder.encoders[key].parameters()
+        yield self.score_weight
+
+
+class CURLSAC(ConcatSAC):
+    """SAC-AE-style SAC on concatenated codes whose image encoders also learn CURL's contrast (module docstring).
+
+    :param policy: the policy (``"CURLPolicy"``)
+    :param env: the training env
+    :param image_pad: random-shift padding in pixels (4)
+    :param kwargs: :class:`~sb3_mib.baselines.common.ConcatSAC`'s other arguments (``representation_learning_rate``:
+        the CURL optimizer's, 1e-4, MIB's)
+    """
+
+    policy_aliases: ClassVar[dict[str, type[BasePolicy]]] = {"CURLPolicy": CURLPolicy}
+    engine_policy = CURLPolicy
+    policy: CURLPolicy  # type: ignore[assignment]
+
+    def __init__(self, policy: str | type[CURLPolicy], env: GymEnv | str, image_pad: int = 4, **kwargs: Any):
+        super().__init__(policy, env, image_pad=image_pad, **kwargs)
+
+    def _representation_loss(self, step: StepBatch, metrics: dict[str, th.Tensor]) -> th.Tensor:
+        """CURL's InfoNCE between the step's image codes of o_t and the target encoder's of another shift of o_t."""
+        policy = self.policy
+        anchors = step.first_features[:, : policy.image_code_dim]
+        with th.no_grad():
+            positives = policy.target_image_codes(self._shifted_inputs(step.observations))
+        scores = losses.bilinear_scores(anchors, positives, policy.score_weight)
+        scores = scores - scores.max(dim=1, keepdim=True).values.detach()  # CURL's compute_logits
+        info_nce = losses.info_nce_from_scores(scores)
+        metrics["curl_info_nce"] = info_nce.detach()
+        metrics["curl_info_nce_accuracy"] = losses.contrastive_accuracy(scores.detach())
+        return info_nce
