@@ -1,4 +1,4 @@
-"""Import hook that registers sb3-mib's ``mib_sac`` with rl-zoo3 whenever rl-zoo3 is imported.
+"""Import hook that registers sb3-mib's algorithms (``mib_sac`` and the baselines) with rl-zoo3 whenever it is imported.
 
 Installed with the package as ``sb3_mib_zoo_hook.pth``, whose one line runs ``install()`` at interpreter
 start. It imports only the standard library then: it puts a finder on ``sys.meta_path`` that, when

@@ -47,7 +47,7 @@ __all__ = [
 ]
 
 # Measured slowdowns of an emulated-bf16 MIB update against fp32, at the paper's size (batch 128, 9x84x84 + 20):
-# the warning quotes them (see the README's "Precision and speed").
+# the warning quotes them (see docs/performance.md).
 EMULATED_BF16_SLOWDOWN = {"AVX2": "13x on a 2-core AMD EPYC (AVX2)", "AVX512": "2.5x on a 2-core Xeon Skylake (AVX-512)"}
 
 # oneDNN's ONEDNN_MAX_CPU_ISA values below which it has no native bf16 instructions (its docs' ISA order).

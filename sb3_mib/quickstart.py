@@ -20,7 +20,7 @@ of 84x84, fast rendering, batch 32, 256-unit hidden layers instead of 1024, 500 
 or GPU runs it natively, fp32 elsewhere: :mod:`sb3_mib.hardware`). The MIB model itself (encoders, stochastic
 bottleneck, InfoNCE with the bilinear score) is the paper's. The size is set by the slowest CPU we measured, a 2-core
 Xeon Skylake without bf16, where an fp32 update at 48x48 and batch 64 takes 200 ms (71 ms at 32x32 and batch 32);
-the whole command must end within 8 minutes there, as on an AVX2 or an AMX CPU. Measured figures: see the README.
+the whole command must end within 8 minutes there, as on an AVX2 or an AMX CPU. Measured figures: ``docs/results.md``.
 """
 
 from __future__ import annotations

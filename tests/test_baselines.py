@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 import torch as th
@@ -10,27 +12,34 @@ from conftest import NoisyImageEnv, TinyMultimodalEnv, tiny_policy_kwargs
 
 from sb3_mib import SAC
 from sb3_mib.baselines import (
-    CONTENDERS,
     DBSAC,
     ConcatExtractor,
     ConcatPolicy,
     ConcatSAC,
+    CURLPolicy,
     DBPolicy,
     DrQSAC,
     MuMMIPolicy,
     MuMMISAC,
     PoEExtractor,
     VanillaSAC,
-    make,
 )
 from sb3_mib.baselines.mummi_sac import mse_scores
 from sb3_mib.engine import sac as engine_sac
 from sb3_mib.engine.buffers import FrameStackReplayBuffer
-from sb3_mib.registry import contender_kwargs
+from sb3_mib.registry import CONTENDERS, METHODS, contender_kwargs, make, zoo_methods
 
 BATCH = 32
-BASELINES = ["vanilla_sac", "drq_sac", "db_sac", "mummi_sac"]
-CONCAT_BASELINES = ["vanilla_sac", "drq_sac", "db_sac"]
+# From the registry: every baseline as it is registered (not its variants), and those whose features are the codes.
+BASELINES = [
+    name
+    for name, method in METHODS.items()
+    if method.algorithm_path.startswith("sb3_mib.baselines.") and set(method.kwargs) == {"policy"}
+]
+CONCAT_BASELINES = [name for name in BASELINES if not issubclass(METHODS[name].algorithm, MuMMISAC)]
+# One method per rl-zoo3 algorithm (its first entry), and MIB with its ablations on the two sensors.
+ZOO_METHODS = [next(name for name, method in METHODS.items() if method.zoo_algo == algo) for algo in zoo_methods()]
+MIB_ABLATIONS = [name for name, method in METHODS.items() if method.zoo_algo == "mib_sac" and not method.env_kwargs]
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
@@ -59,6 +68,8 @@ def parts(policy: ConcatPolicy) -> dict[str, th.nn.Module]:
             [*policy.transition.parameters(), *policy.generative.parameters(), policy.generative_std, policy.score_weight]
         )
         modules["projection_head"] = policy.projection_head
+    if isinstance(policy, CURLPolicy):
+        modules["score_weight"] = th.nn.ParameterList([policy.score_weight])
     if isinstance(policy, MuMMIPolicy):
         modules["experts"] = policy.encoder.experts
         modules["joint_transform"] = policy.joint_transform
@@ -115,6 +126,7 @@ def test_baseline_trains_saves_and_loads(name, tmp_path):
         ("mummi_sac", "critic", {"image_encoder", "proprio_encoder", "experts", "q_networks"}),
         ("db_sac", "representation", {"image_encoder", "proprio_encoder", "db_heads", "projection_head"}),
         ("mummi_sac", "representation", {"image_encoder", "proprio_encoder", "experts", "joint_transform"}),
+        ("curl_sac", "representation", {"image_encoder", "score_weight"}),
     ],
 )
 def test_gradient_routing_critic_trains_encoders_actor_is_detached(name, active, expected):
@@ -234,7 +246,7 @@ def test_drq_targets_move_by_ema_at_drqs_single_rate():
 
 
 def test_db_loss_is_the_weighted_sum_of_its_terms():
-    model = filled(make_tiny("db_sac", kl_weight=0.5, nce_weight=0.2, likelihood_weight=0.3))
+    model = filled(make_tiny("db_sac", kl_coef=0.5, contrastive_coef=0.2, likelihood_coef=0.3))
     model.train(gradient_steps=1, batch_size=BATCH)
     values = model.logger.name_to_value
     expected = 0.5 * values["train/db_kl"] + 0.2 * values["train/db_info_nce"] + 0.3 * values["train/db_nll"]
@@ -242,12 +254,9 @@ def test_db_loss_is_the_weighted_sum_of_its_terms():
     assert values["train/db_kl"] >= 0 and 0 <= values["train/db_info_nce_accuracy"] <= 1
 
 
-@pytest.mark.parametrize(
-    "name, learning_rate, metric, margin",
-    [("db_sac", "db_learning_rate", "db_loss", 0.1), ("mummi_sac", "mummi_learning_rate", "mummi_loss", 0.3)],
-)
-def test_auxiliary_loss_falls(name, learning_rate, metric, margin):
-    model = filled(make_tiny(name, learning_starts=300, **{learning_rate: 1e-3}))
+@pytest.mark.parametrize("name, metric, margin", [("db_sac", "db_loss", 0.1), ("mummi_sac", "mummi_loss", 0.3)])
+def test_auxiliary_loss_falls(name, metric, margin):
+    model = filled(make_tiny(name, learning_starts=300, representation_learning_rate=1e-3))
     history = []
     for _ in range(15):
         model.train(gradient_steps=10, batch_size=BATCH)
@@ -313,12 +322,15 @@ def test_registry_names_reach_the_right_switches():
     assert (drq.image_pad, drq.target_augmentations, drq.q_augmentations, drq.encoder_tau) == (4, 2, 2, 0.01)
     db = models["db_sac"]
     assert type(db) is DBSAC and isinstance(db.policy, DBPolicy) and db.representation_optimizer is not None
-    assert (db.image_pad, db.kl_weight, db.nce_weight, db.likelihood_weight, db.db_learning_rate) == (4, 0.1, 0.01, 0.1, 1e-4)
+    assert (db.image_pad, db.kl_coef, db.contrastive_coef, db.likelihood_coef) == (4, 0.1, 0.01, 0.1)
+    assert db.representation_learning_rate == 1e-4
     mummi = models["mummi_sac"]
     assert type(mummi) is MuMMISAC and isinstance(mummi.policy.encoder, PoEExtractor)
-    assert (mummi.image_pad, mummi.contrastive_coef, mummi.mummi_learning_rate) == (4, 1.0, 1e-4)
+    assert (mummi.image_pad, mummi.contrastive_coef, mummi.representation_learning_rate) == (4, 1.0, 1e-4)
+    # Every rl-zoo3 algorithm of the registry has its YAML, and every YAML its algorithm.
     zoo_algos = {CONTENDERS[name].zoo_algo for name in CONTENDERS}
-    assert zoo_algos == {"mib_sac", "vanilla_sac", "drq_sac", "db_sac", "mummi_sac"}
+    yamls = {path.stem for path in (Path(__file__).resolve().parents[1] / "hyperparams").glob("*.yml")}
+    assert zoo_algos == yamls and {"mib_sac", "vanilla_sac", "drq_sac", "db_sac", "mummi_sac", "curl_sac"} <= zoo_algos
 
 
 def test_registry_merges_shared_kwargs_and_refuses_to_undo_a_switch():
@@ -401,7 +413,7 @@ def test_zoo_registration_and_yaml(algo, algorithm, policy):
         assert getattr(model, key) == getattr(default, key), key
 
 
-@pytest.mark.parametrize("name", ["mib", "vanilla_sac", "drq_sac", "db_sac", "mummi_sac"])
+@pytest.mark.parametrize("name", ZOO_METHODS)
 def test_optuna_sampler_gives_arguments_that_build_the_algorithm(name):
     """Each sampler's names are constructor arguments, so a trial builds the contender it tunes; trial ids convert back."""
     optuna = pytest.importorskip("optuna")
@@ -416,7 +428,7 @@ def test_optuna_sampler_gives_arguments_that_build_the_algorithm(name):
         assert getattr(model, key) == value, key
 
 
-@pytest.mark.parametrize("name", ["mib", "mib_non_kl", "mib_non_loss", "mib_non_img", "mib_non_prop"])
+@pytest.mark.parametrize("name", MIB_ABLATIONS)
 def test_mib_and_its_ablations_by_name_train_save_and_load(name, tmp_path):
     model = make_tiny(name)
     model.learn(300)

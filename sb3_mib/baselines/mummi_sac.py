@@ -1,95 +1,23 @@
 """MuMMI (Chen, Lee and Soh, ICRA 2021, "Multi-Modal Mutual Information (MuMMI) Training for Robust Self-Supervised
 Deep Reinforcement Learning") on SAC, as a baseline: MuMMI's representation objective, without its world model.
 
-What MuMMI's code trains (``clear-nus/MuMMI``: ``mummi.py``'s ``CMDreamer._train``, ``models.py``, ``config.py``):
-one Gaussian expert per modality (``Embed2prob``: an MLP on the modality's code, std = softplus + 0.1), fused by
-a weighted mean of the experts' means with weights 1/sigma and a 0.01 in the denominator (its "product of
-experts"); the fused code enters an RSSM whose stochastic posterior q(s_t | h_t, e_t) is held to the prior
-p(s_t | s_{t-1}, a_{t-1}) by a KL with 3 free nats (``tf.maximum`` of the KL's batch mean, ``kl_scale`` 1); and,
-instead of reconstructing the observations, an InfoNCE per modality between ``z2embed`` (Linear + ReLU) of the
-latent state of step t and that modality's expert mean at the SAME step t, with the "mse" kernel
-``h = -||z - x||^2`` on raw codes, every other step of the B x T sequence batch as a negative, weights 1 (image,
-depth) and 0.001 (touch). Both sides of the contrast carry gradient, and one Adam trains encoders, experts, RSSM
-and ``z2embed``. Its agent reads the posterior's features ``[stoch, deter]``, the stochastic part a sample.
-
-Ours, on the transitions (o_t, a_t, o_{t+1}) of a minibatch:
+On the transitions (o_t, a_t, o_{t+1}) of a minibatch:
 
     c^m = e_m(o^m)                                 per-modality encoders (SAC-AE's ConvEncoder, MIB's VectorEncoder)
-    (mu_m, sigma_m) = expert_m(c^m)                Gaussian experts, sigma = softplus + 0.1      (MuMMI's Embed2prob)
-                                                   mu_m layer-normalised, without a gain: |mu_m| = sqrt(latent_dim)
-    e = sum_m (mu_m / sigma_m) / (sum_m 1 / sigma_m + 0.01)                   MuMMI's product of experts, as it is
+    (mu_m, sigma_m) = expert_m(c^m)                Gaussian experts, sigma = softplus + 0.1, mu_m layer-normalised
+    e = sum_m (mu_m / sigma_m) / (sum_m 1 / sigma_m + 0.01)                   MuMMI's product of experts
     q(s | o) = N(m_q(e), softplus + 0.1)           the posterior: the stochastic joint state SAC reads
     p(s_{t+1} | s_t, a_t) = N(m_p(s_t, a_t), softplus + 0.1)                  the learned one-step prior
 
     L = kl_coef * max( mean_b KL( q(s_{t+1} | o_{t+1}) || p(s_{t+1} | s_t, a_t) ), free_nats )
-        + contrastive_coef * sum_m w_m * InfoNCE( g(s_{t+1}), mu_m(o_{t+1}) ),   s_t ~ q(. | o_t), s_{t+1} ~ q(. | o_{t+1})
+        + contrastive_coef * sum_m w_m * InfoNCE( g(s_{t+1}), mu_m(o_{t+1}) )
 
-    h_m[b, l] = -|| g(s_{t+1})[b] / |g(s_{t+1})[b]| - mu_m(o_{t+1})[l] / |mu_m(o_{t+1})[l]| ||^2 / temperature
+with g MuMMI's ``z2embed`` and the kernel ``-|| q/|q| - k/|k| ||^2 / temperature`` (MuMMI's "mse" kernel on unit
+codes). SAC reads the posterior's sample in training mode and its mean in eval mode (acting, the target encoder).
 
-g is MuMMI's ``z2embed`` (Linear + ReLU). The query and its keys come from the same observation o_{t+1}: MuMMI's
-contrast, which asks the joint state to agree with every modality's expert. The B - 1 other next observations of
-the minibatch are the negatives. The KL links the two steps: the prior reads s_t, the critic's own features of o_t.
-o_{t+1} goes once more through the online encoders, forward and backward (MuMMI's keys have gradient).
-
-Kept: the experts and their std floor, the 1/sigma fusion with its 0.01, the softplus + 0.1 posterior and prior,
-the KL of the posterior to a learned prior with MuMMI's free nats (3, clamping the batch mean; its weight is
-adapted, see below), the "mse" kernel between z2embed(state) and each expert's mean of the same step, gradients on
-both sides, the ELU of its RSSM and the ReLU of its experts and z2embed.
-
-Adapted:
-
-- No recurrent state. The transition data give o_t, a_t, o_{t+1}, so the posterior is q(s | o), from the fused code
-  alone (MuMMI's also reads its GRU's deterministic state h_t), and the prior is one step, p(s_{t+1} | s_t, a_t),
-  an MLP where MuMMI's has its GRU. The frame stack is the only memory, and the whole state pays the KL (MuMMI's
-  deterministic part, which carries what the past predicts, pays none).
-- What SAC reads (``PoEExtractor.forward``): the posterior's sample in training mode, the posterior's mean in eval
-  mode. MuMMI's agent reads ``[stoch, deter]`` with ``stoch`` a sample, and ``stoch`` is the only part of it that
-  sees the current observation, so the critic and the actor's updates read a reparameterised sample of s_t, whose
-  noise and KL are what make it MuMMI's state and not a plain fused code. Acting (SB3's ``predict``, with the
-  policy in eval mode) and the TD target (the target encoder, which the engine keeps in eval mode) read the mean,
-  so that deterministic evaluation is deterministic and the target has no extra noise.
-- Bounded codes. MuMMI scores raw codes, and nothing bounds them: once the positives are the nearest pairs,
-  multiplying every code by c > 1 multiplies every score by c^2 and lowers the loss with no new information. Here
-  the kernel divides queries and keys by their norms, so the loss is the same for any scale of either, and the
-  temperature (0.2 on squared distances between unit vectors: SimCLR's 0.1 on their cosine) sets the scores' range
-  in place of the codes' norms. The experts' means are also layer-normalised: without it the image expert's norm
-  grew tenfold in 1000 walker updates (1.1 to 11), which slows a normalised kernel's training of the code (its
-  gradient falls as 1 / norm), and on the tiny test env (learning rate 1e-3) the contrast learned far more slowly
-  (accuracy 0.07 image, 0.05 proprio after 1000 updates, against 0.14 and 0.32 with it, 0.12 and 0.36 with MuMMI's
-  raw kernel).
-  :func:`mse_scores` is MuMMI's kernel on raw codes; :func:`normalized_mse_scores` is what the loss uses. Logged
-  per step: ``mummi_query_norm``, ``mummi_key_norm_<key>`` (before the layer norm, which fixes it at sqrt(50)) and
-  ``mummi_key_cosine_<key>`` (the mean cosine between
-  the codes of two observations: 1 when they have collapsed onto one direction).
-- Sizes: the state has 50 dimensions (the features every contender gives SAC; MuMMI's stochastic state has 30 and
-  its deterministic one 200), experts of 50 (MuMMI: 1024) on 1024 hidden units, posterior and prior 200 wide.
-- Per-modality weights: ``modality_weights`` (1 for every key unless given; MuMMI's 0.001 was for touch, a sparse
-  contact sensor, while our vectors hold the full proprioceptive state). Orthogonal initialisation (SAC-AE's) in
-  place of Keras's Glorot. Adam at MIB's rate 1e-4 (MuMMI's model learning rate is 6e-4) without its gradient
-  clipping at norm 30. Random shift (pad 4), as in MIB's pipeline; the contrast and the posterior read the first
-  shifted copy of o_{t+1}, the one the TD target reads.
-
-Dropped: the world model's reward head (the critic's TD loss trains the encoders instead) and its decoders (MuMMI
-builds them only for its image summaries), learning the actor and the value in imagination and the trajectory
-optimisation of its actions (SAC's actor and twin critic instead), the 50-step sequences (MuMMI's negatives include
-neighbouring steps of the same episode; ours are the minibatch's other transitions), and the masks of missing
-modalities (its flags; every modality is present here).
-
-Which frames the terms see: the query and the keys read the same frame stack of o_{t+1}, so the query is computed
-from its own keys, as in MuMMI; what keeps the match from being a copy is the KL, which lets s_{t+1} hold only a
-few nats that the prior does not predict. The prior reads s_t, from the stack of o_t, which shares two of its
-three frames with o_{t+1}. The critic trains the encoders through s_t, MuMMI's loss (with its own Adam) through both.
-
-The KL's weight, 0.1 (``kl_coef``; MuMMI's ``kl_scale`` is 1). Here the whole state pays the KL, where MuMMI's pays
-it only on its 30 stochastic dimensions beside 200 deterministic ones that carry the past for free. With MuMMI's
-weight of 1 the contrast collapses on the walker (``benchmarks/mummi_probe.py``: Hurdle Walker Walk, cpu-small
-settings, batch 64, chance 1/64, seed 0): within the first 100 updates the experts' means collapse onto one
-direction per modality (mean cosine 0.99), every InfoNCE sits at log B and the accuracy stays at chance after 1000
-updates, with or without the engine's first burst; MuMMI's raw kernel on unbounded codes collapses too. Without the
-KL (``kl_coef=0``) the task is nearly a copy (0.35 image, 0.90 proprio after 1000 updates, a KL of 265 nats). At
-0.1 it is a real task: at chance at initialisation, then after 1000 updates 0.11 image and 0.46 proprio (seed 0),
-0.09 and 0.52 (seed 1), with a KL of 7 to 9 nats. On the tiny test env the loss is learned at every weight
-(``tests/test_mummi.py``).
+What MuMMI's code trains, what is kept, adapted (no recurrent state, bounded codes, sizes, weights, ``kl_coef`` 0.1
+where MuMMI's ``kl_scale`` is 1, with the measurements behind each choice) and dropped (the world model, imagination,
+the 50-step sequences): ``docs/methods/mummi_sac.md``.
 """
 
 from __future__ import annotations

@@ -1,5 +1,5 @@
-"""Write a grid of egocentric frames (the README's ``docs/egocentric.png``), or of colour beside depth (``--depth``,
-the README's ``docs/depth.png``).
+"""Write a grid of egocentric frames (``docs/egocentric.png``, shown in the README), or of colour beside depth (``--depth``,
+``docs/depth.png``, shown in ``docs/tasks.md``).
 
 Top row: the newest egocentric frame of each task, clean. Bottom row: the hurdle walker and cheetah,
 clean and with the natural-video background perturbation (the offline ``"noise"`` source, or the
