@@ -63,7 +63,8 @@ class _MovedModules:  # an importlib finder and loader by duck typing (importlib
     """Finds the old names of :data:`MOVED` and loads each as a module that forwards to the new ones."""
 
     def find_spec(self, fullname: str, path: Any = None, target: Any = None) -> ModuleSpec | None:
-        return importlib.util.spec_from_loader(fullname, self) if fullname in MOVED else None
+        # A Loader by exec_module (typeshed's protocol asks for the deprecated load_module too).
+        return importlib.util.spec_from_loader(fullname, self) if fullname in MOVED else None  # type: ignore[arg-type]
 
     def create_module(self, spec: ModuleSpec) -> types.ModuleType | None:
         return None  # the default module object
