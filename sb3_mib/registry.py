@@ -239,7 +239,7 @@ def small_widths(name: str, hidden: int = 256) -> dict[str, Any]:
     return policy_kwargs
 
 
-def contender_kwargs(name: str, **overrides: Any) -> tuple[type[BaseAlgorithm], dict[str, Any]]:
+def method_kwargs(name: str, **overrides: Any) -> tuple[type[BaseAlgorithm], dict[str, Any]]:
     """The algorithm class of ``name`` and its constructor arguments with ``overrides`` merged in.
 
     The method's own switches win over ``overrides`` (``make("mib_non_kl", env, kl_coef=1e-4)`` is refused),
@@ -259,12 +259,15 @@ def contender_kwargs(name: str, **overrides: Any) -> tuple[type[BaseAlgorithm], 
     return method.algorithm, kwargs
 
 
+contender_kwargs = method_kwargs  # the name before issue 25
+
+
 def make(name: str, env: GymEnv | str, **overrides: Any) -> BaseAlgorithm:
-    """Build the method ``name`` on ``env`` (see :func:`contender_kwargs` for ``overrides``).
+    """Build the method ``name`` on ``env`` (see :func:`method_kwargs` for ``overrides``).
 
     :param name: a key of :data:`METHODS`
     :param env: the training env
     :param overrides: further constructor arguments
     """
-    algorithm, kwargs = contender_kwargs(name, **overrides)
+    algorithm, kwargs = method_kwargs(name, **overrides)
     return algorithm(env=env, **kwargs)

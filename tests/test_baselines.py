@@ -27,7 +27,7 @@ from sb3_mib.baselines import (
 from sb3_mib.baselines.mummi_sac import mse_scores
 from sb3_mib.engine import sac as engine_sac
 from sb3_mib.engine.buffers import FrameStackReplayBuffer
-from sb3_mib.registry import CONTENDERS, METHODS, contender_kwargs, make, zoo_methods
+from sb3_mib.registry import CONTENDERS, METHODS, make, method_kwargs, zoo_methods
 
 BATCH = 32
 # From the registry: every baseline as it is registered (not its variants), and those whose features are the codes.
@@ -334,14 +334,14 @@ def test_registry_names_reach_the_right_switches():
 
 
 def test_registry_merges_shared_kwargs_and_refuses_to_undo_a_switch():
-    algorithm, kwargs = contender_kwargs("mib_non_img", policy_kwargs={"net_arch": [8]}, seed=3)
+    algorithm, kwargs = method_kwargs("mib_non_img", policy_kwargs={"net_arch": [8]}, seed=3)
     assert algorithm is SAC
     assert kwargs == {"policy": "MIBPolicy", "policy_kwargs": {"net_arch": [8], "image_keys": ()}, "seed": 3}
     assert CONTENDERS["mib_non_img"].kwargs["policy_kwargs"] == {"image_keys": ()}  # the registry entry is untouched
     with pytest.raises(ValueError, match="mib_non_kl"):
-        contender_kwargs("mib_non_kl", kl_coef=1e-4)
+        method_kwargs("mib_non_kl", kl_coef=1e-4)
     with pytest.raises(KeyError, match="known"):
-        contender_kwargs("mib_non_klx")
+        method_kwargs("mib_non_klx")
 
 
 def test_bad_arguments_get_clear_errors():

@@ -16,7 +16,7 @@ from conftest import TinyMultimodalEnv, tiny_policy_kwargs
 from stable_baselines3.common.logger import configure
 
 from sb3_mib import SAC
-from sb3_mib.registry import contender_kwargs, make
+from sb3_mib.registry import make, method_kwargs
 
 LEARNING_STARTS, BATCH = 64, 16
 AOT_EAGER = {"backend": "aot_eager", "fullgraph": True}
@@ -120,7 +120,7 @@ def test_a_loaded_model_compiles_its_step_again_and_trains_as_eager(tmp_path):
     model = build("mib", AOT_EAGER)
     train(model)
     model.save(tmp_path / "compiled.zip")
-    algorithm, _ = contender_kwargs("mib")
+    algorithm, _ = method_kwargs("mib")
     eager = algorithm.load(tmp_path / "compiled.zip", env=TinyMultimodalEnv())
     assert eager.compile is False  # compiling is the loading process's choice
     compiled = algorithm.load(tmp_path / "compiled.zip", env=TinyMultimodalEnv(), compile=AOT_EAGER)

@@ -310,7 +310,7 @@ def test_the_actors_log_prob_is_sb3s_without_state_on_the_distribution(tiny_env)
 def test_the_first_train_is_sac_aes_burst(name, tmp_path):
     """SAC-AE's train.py: its first update runs init_steps (learning_starts) updates, each with the actor's and the
     targets'; then one per call, at the intervals. A loaded model does not burst again; initial_burst=False opts out."""
-    from sb3_mib.registry import contender_kwargs, make
+    from sb3_mib.registry import make, method_kwargs
 
     kwargs = {"policy_kwargs": tiny_policy_kwargs(name), "learning_starts": 24, "batch_size": BATCH, "seed": 0}
     model = make(name, TinyMultimodalEnv(), **kwargs)
@@ -325,7 +325,7 @@ def test_the_first_train_is_sac_aes_burst(name, tmp_path):
     model.train(gradient_steps=1, batch_size=BATCH)
     assert model._n_updates == 26 and model._metric_counts["actor_loss"] == 25
     model.save(tmp_path / "model.zip")
-    loaded = contender_kwargs(name)[0].load(tmp_path / "model.zip", env=TinyMultimodalEnv())
+    loaded = method_kwargs(name)[0].load(tmp_path / "model.zip", env=TinyMultimodalEnv())
     loaded.replay_buffer = model.replay_buffer
     loaded.set_logger(configure(None, []))
     loaded.train(gradient_steps=1, batch_size=BATCH)

@@ -29,7 +29,6 @@ from typing import Any, ClassVar
 
 import torch as th
 from gymnasium import spaces
-from stable_baselines3.common.policies import BasePolicy
 from stable_baselines3.common.torch_layers import BaseFeaturesExtractor
 from stable_baselines3.common.type_aliases import GymEnv, Schedule
 
@@ -98,21 +97,20 @@ class ConcatPolicy(SharedEncoderPolicy):
 
 
 class ConcatSAC(SharedEncoderSAC):
-    """SAC-AE-style SAC on :class:`ConcatPolicy` (the engine's step), with DrQ's K/M averaging as an option.
+    """SAC-AE-style SAC on :class:`ConcatPolicy` (the engine's step; DrQ's K/M averaging is the engine's
+    ``target_augmentations`` and ``q_augmentations``).
 
-    Defaults are the paper's SAC settings (the engine's); no representation loss here: subclasses add one through
-    :meth:`~sb3_mib.engine.sac.SharedEncoderSAC._representation_loss` and its optimizer.
+    Defaults are the paper's SAC settings (the engine's), without random shift; no representation loss here:
+    subclasses add one through :meth:`~sb3_mib.engine.sac.SharedEncoderSAC._representation_loss`.
 
     :param policy: the policy (``"ConcatPolicy"``)
     :param env: the training env
     :param image_pad: random-shift padding in pixels for image keys (0 turns augmentation off)
-    :param target_augmentations: K, the number of random shifts of the next observation whose targets are averaged
-    :param q_augmentations: M, the number of random shifts of the observation whose Q losses are averaged
     :param kwargs: the engine's (:class:`~sb3_mib.engine.sac.SharedEncoderSAC`) other arguments: ``encoder_tau``,
-        ``actor_update_interval``, ``compile`` and :class:`stable_baselines3.SAC`'s
+        ``target_augmentations``, ``q_augmentations``, ``actor_update_interval``, ``compile`` and
+        :class:`stable_baselines3.SAC`'s
     """
 
-    policy_aliases: ClassVar[dict[str, type[BasePolicy]]] = {"ConcatPolicy": ConcatPolicy}
     engine_policy: ClassVar[type[SharedEncoderPolicy]] = ConcatPolicy
     policy: ConcatPolicy  # type: ignore[assignment]
 
@@ -121,17 +119,8 @@ class ConcatSAC(SharedEncoderSAC):
         policy: str | type[ConcatPolicy],
         env: GymEnv | str,
         image_pad: int = 0,
-        target_augmentations: int = 1,
-        q_augmentations: int = 1,
         **kwargs: Any,
     ):
-        if target_augmentations < 1 or q_augmentations < 1:
-            raise ValueError(
-                "target_augmentations (K) and q_augmentations (M) must be >= 1, "
-                f"got {target_augmentations} and {q_augmentations}."
-            )
-        self.target_augmentations = target_augmentations
-        self.q_augmentations = q_augmentations
         super().__init__(policy, env, image_pad=image_pad, **kwargs)
 
     def _setup_model(self) -> None:

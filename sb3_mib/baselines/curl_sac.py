@@ -24,11 +24,10 @@ MuMMI's here; CURL's ``encoder_lr`` is 1e-3); the EMA of the target encoder is t
 from __future__ import annotations
 
 from collections.abc import Iterator
-from typing import Any, ClassVar
+from typing import Any
 
 import torch as th
 from gymnasium import spaces
-from stable_baselines3.common.policies import BasePolicy
 from stable_baselines3.common.type_aliases import GymEnv, Schedule
 from torch import nn
 
@@ -80,7 +79,6 @@ class CURLSAC(ConcatSAC):
         the CURL optimizer's, 1e-4, MIB's)
     """
 
-    policy_aliases: ClassVar[dict[str, type[BasePolicy]]] = {"CURLPolicy": CURLPolicy}
     engine_policy = CURLPolicy
     policy: CURLPolicy  # type: ignore[assignment]
 

@@ -28,11 +28,10 @@ from __future__ import annotations
 
 import copy
 from collections.abc import Iterator
-from typing import Any, ClassVar
+from typing import Any
 
 import torch as th
 from gymnasium import spaces
-from stable_baselines3.common.policies import BasePolicy
 from stable_baselines3.common.preprocessing import get_action_dim
 from stable_baselines3.common.type_aliases import GymEnv, Schedule
 from torch import nn
@@ -110,11 +109,6 @@ class DBPolicy(ConcatPolicy):
         """The target projection head follows the projection head with the target encoder, at ``encoder_tau``."""
         return [*super().ema_pairs(), (self.projection_head, self.projection_head_target)]
 
-    def set_training_mode(self, mode: bool) -> None:
-        super().set_training_mode(mode)
-        for module in (self.transition, self.generative, self.projection_head):
-            module.train(mode)
-
 
 class DBSAC(ConcatSAC):
     """SAC-AE-style SAC whose encoders are also trained by the Dynamic Bottleneck loss (see the module docstring).
@@ -132,7 +126,6 @@ class DBSAC(ConcatSAC):
     ``db_learning_rate`` for the learning rate.
     """
 
-    policy_aliases: ClassVar[dict[str, type[BasePolicy]]] = {"DBPolicy": DBPolicy}
     engine_policy = DBPolicy
     policy: DBPolicy  # type: ignore[assignment]
 

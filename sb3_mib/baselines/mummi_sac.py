@@ -23,11 +23,10 @@ the 50-step sequences): ``docs/methods/mummi_sac.md``.
 from __future__ import annotations
 
 from collections.abc import Iterator, Mapping, Sequence
-from typing import Any, ClassVar, NamedTuple
+from typing import Any, NamedTuple
 
 import torch as th
 from gymnasium import spaces
-from stable_baselines3.common.policies import BasePolicy
 from stable_baselines3.common.preprocessing import get_action_dim
 from stable_baselines3.common.torch_layers import BaseFeaturesExtractor
 from stable_baselines3.common.type_aliases import GymEnv, Schedule
@@ -298,7 +297,6 @@ class MuMMISAC(ConcatSAC):
         the MuMMI optimizer's, 1e-4, MIB's; ``mummi_learning_rate``, its old name, is accepted)
     """
 
-    policy_aliases: ClassVar[dict[str, type[BasePolicy]]] = {"MuMMIPolicy": MuMMIPolicy}
     engine_policy = MuMMIPolicy
     policy: MuMMIPolicy  # type: ignore[assignment]
 

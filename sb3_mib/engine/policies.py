@@ -239,6 +239,14 @@ class SharedEncoderPolicy(SACPolicy):
         encoder."""
         yield from ()
 
+    def set_training_mode(self, mode: bool) -> None:
+        """SB3's (the actor and the critic); the method's own heads follow the mode too, the targets stay in eval."""
+        super().set_training_mode(mode)
+        targets = {id(self.critic_target), *(id(target) for _, target in self.ema_pairs())}
+        for module in self.children():
+            if id(module) not in targets:
+                module.train(mode)
+
     def ema_pairs(self) -> list[tuple[nn.Module, nn.Module]]:
         """``(online, target)`` modules that follow each other by EMA at ``encoder_tau``: the encoder and the target
         encoder, and any head of the method that has a target (MIB's and DB's projection heads)."""

@@ -104,6 +104,9 @@ class SharedEncoderSAC(StepLoopSAC):
         capability 8.0 or more, a CPU with AMX-BF16 or AVX512-BF16) and fp32 elsewhere, resolved when the model is built
         and again when it is loaded; an explicit ``"bf16"`` where it is only emulated warns once. ``model.precision``
         is the resolved value; both are saved with the model; ``load(path, precision="fp32")`` overrides them.
+    :param target_augmentations: DrQ's K (its Algorithm 1): random-shifted copies of the next observation whose TD
+        targets are averaged (1: SAC-AE's SAC)
+    :param q_augmentations: DrQ's M: random-shifted copies of the observation whose Q losses are averaged (1)
     :param representation_learning_rate: learning rate of the representation optimizer (Adam; 1e-4, MIB's, for every
         method that has a representation loss; constant: SB3's ``learning_rate`` schedule drives the actor, the critic
         and the temperature only). Its old names ``mib_learning_rate``, ``db_learning_rate`` and
@@ -124,18 +127,14 @@ class SharedEncoderSAC(StepLoopSAC):
     policy: SharedEncoderPolicy  # type: ignore[assignment]
     # Adam betas of the temperature: SAC-AE's (beta1 = 0.5).
     temperature_betas: ClassVar[tuple[float, float]] = (0.5, 0.999)
-    # DrQ's K and M (its Algorithm 1): random-shifted copies of the next observation whose TD targets are averaged,
-    # and of the observation whose Q losses are averaged. 1 and 1 is SAC-AE's SAC.
-    target_augmentations: int = 1
-    q_augmentations: int = 1
     representation_optimizer: th.optim.Optimizer | None
     # The representation's Adam as the fused kernel (MIB's since it was written; the baselines' the foreach one).
     fused_representation_adam: ClassVar[bool] = False
     # Views of the policy's parameters, rebuilt by _setup_model: what each optimizer steps and each EMA moves.
     _q_params: list[th.Tensor]
     _q_target_params: list[th.Tensor]
-    _encoder_params: list[th.Tensor]
-    _encoder_target_params: list[th.Tensor]
+    _ema_online_params: list[th.Tensor]
+    _ema_target_params: list[th.Tensor]
     _critic_params: list[th.Tensor]
     _actor_params: list[th.Tensor]
     _representation_params: list[th.Tensor]
@@ -176,6 +175,8 @@ class SharedEncoderSAC(StepLoopSAC):
         image_pad: int = 4,
         compile: bool | dict[str, Any] = False,
         precision: str = "fp32",
+        target_augmentations: int = 1,
+        q_augmentations: int = 1,
         representation_learning_rate: float = 1e-4,
         _init_setup_model: bool = True,
     ):
@@ -185,11 +186,17 @@ class SharedEncoderSAC(StepLoopSAC):
             raise ValueError(f"image_pad must be >= 0 pixels, got {image_pad}.")
         if actor_update_interval < 1 or (target_update_interval is not None and target_update_interval < 1):
             raise ValueError("actor_update_interval and target_update_interval must be >= 1.")
+        if target_augmentations < 1 or q_augmentations < 1:
+            raise ValueError(
+                "target_augmentations (K) and q_augmentations (M) must be >= 1, "
+                f"got {target_augmentations} and {q_augmentations}."
+            )
         if representation_learning_rate <= 0:
             raise ValueError(f"representation_learning_rate must be > 0, got {representation_learning_rate}.")
         self.encoder_tau = encoder_tau
         self.image_pad = image_pad
         self.representation_learning_rate = representation_learning_rate
+        self.target_augmentations, self.q_augmentations = target_augmentations, q_augmentations
         self.representation_optimizer = None
         self._scaled_keys: frozenset[str] | None = None  # the image keys _preprocess scales to [0, 1]
         super().__init__(
@@ -237,6 +244,12 @@ class SharedEncoderSAC(StepLoopSAC):
             )
         if _init_setup_model:
             self._setup_model()
+
+    def __init_subclass__(cls, **kwargs: Any) -> None:
+        super().__init_subclass__(**kwargs)
+        # A method names its policy once: as engine_policy, which is also its alias ("MIBPolicy", "DBPolicy", ...).
+        if "engine_policy" in cls.__dict__ and "policy_aliases" not in cls.__dict__:
+            cls.policy_aliases = {**cls.policy_aliases, cls.engine_policy.__name__: cls.engine_policy}
 
     @property
     def _engine_trains(self) -> bool:
@@ -295,8 +308,8 @@ class SharedEncoderSAC(StepLoopSAC):
         policy = self.policy
         self._q_params = [p for q in policy.critic.q_networks for p in q.parameters()]
         self._q_target_params = [p for q in policy.critic_target.q_networks for p in q.parameters()]
-        self._encoder_params = [p for online, _ in policy.ema_pairs() for p in online.parameters()]
-        self._encoder_target_params = [p for _, target in policy.ema_pairs() for p in target.parameters()]
+        self._ema_online_params = [p for online, _ in policy.ema_pairs() for p in online.parameters()]
+        self._ema_target_params = [p for _, target in policy.ema_pairs() for p in target.parameters()]
         self._critic_params = [p for group in policy.critic.optimizer.param_groups for p in group["params"]]
         self._actor_params = [p for group in policy.actor.optimizer.param_groups for p in group["params"]]
         self._rebuild_representation_optimizer()
@@ -440,7 +453,7 @@ class SharedEncoderSAC(StepLoopSAC):
         if update_targets:
             with th.no_grad():  # target <- target + tau (online - target): one fused kernel per list, no Python loop
                 th._foreach_lerp_(self._q_target_params, self._q_params, self.tau)
-                th._foreach_lerp_(self._encoder_target_params, self._encoder_params, self.encoder_tau)
+                th._foreach_lerp_(self._ema_target_params, self._ema_online_params, self.encoder_tau)
         return metrics
 
     def _update_actor_and_temperature(
@@ -485,7 +498,7 @@ class SharedEncoderSAC(StepLoopSAC):
 
     def _excluded_save_params(self) -> list[str]:
         # The parameter lists are views of the policy, rebuilt by _setup_model.
-        derived = ["_q_params", "_q_target_params", "_encoder_params", "_encoder_target_params", "_critic_params"]
+        derived = ["_q_params", "_q_target_params", "_ema_online_params", "_ema_target_params", "_critic_params"]
         derived += ["_actor_params", "_representation_params", "_scaled_keys"]
         return [*super()._excluded_save_params(), *derived]
 

@@ -226,7 +226,7 @@ def run_one(
     """
     from stable_baselines3.common.vec_env import DummyVecEnv
 
-    from sb3_mib.registry import contender_kwargs, make
+    from sb3_mib.registry import make, method_kwargs
 
     spec.check()
     repeat = spec.action_repeat
@@ -243,7 +243,7 @@ def run_one(
                 "or run the grid with --overwrite (overwrite=True), which removes checkpoints of other specs"
             )
         path = RunCheckpoint.settle(folder, path)  # type: ignore[arg-type]
-        algorithm, _ = contender_kwargs(spec.method)
+        algorithm, _ = method_kwargs(spec.method)
         model = algorithm.load(path / RunCheckpoint.MODEL, env=_make_env(spec), device=spec.device)  # type: ignore[operator]
         model.load_replay_buffer(path / RunCheckpoint.BUFFER)  # type: ignore[attr-defined, operator]
         history, seconds_before, started_first = (state["timesteps"], state["results"]), state["seconds"], state["started"]

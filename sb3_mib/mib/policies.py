@@ -118,8 +118,3 @@ class MIBPolicy(SharedEncoderPolicy):
     def ema_pairs(self) -> list[tuple[nn.Module, nn.Module]]:
         """The target encoder and the target projection head follow their online modules at ``encoder_tau``."""
         return [*super().ema_pairs(), (self.projection_head, self.projection_head_target)]
-
-    def set_training_mode(self, mode: bool) -> None:
-        super().set_training_mode(mode)
-        self.prediction_head.train(mode)
-        self.projection_head.train(mode)

@@ -19,11 +19,9 @@ and the target projection head (the engine's order, SAC-AE's).
 
 from __future__ import annotations
 
-from typing import Any, ClassVar
+from typing import Any
 
 import torch as th
-from stable_baselines3 import SAC as SB3SAC
-from stable_baselines3.common.policies import BasePolicy
 from stable_baselines3.common.type_aliases import GymEnv
 from stable_baselines3.sac.policies import SACPolicy
 
@@ -54,7 +52,6 @@ class SAC(SharedEncoderSAC):
     SB3's ``DictReplayBuffer``); pass ``replay_buffer_class=DictReplayBuffer`` to opt out.
     """
 
-    policy_aliases: ClassVar[dict[str, type[BasePolicy]]] = {**SB3SAC.policy_aliases, "MIBPolicy": MIBPolicy}
     engine_policy = MIBPolicy
     fused_representation_adam = True
     policy: MIBPolicy  # type: ignore[assignment]
