@@ -38,7 +38,8 @@ from torch import nn
 from torch.nn import functional as F
 
 from sb3_mib.baselines.common import ConcatPolicy, ConcatSAC
-from sb3_mib.engine.step import StepBatch, accepts_old_names
+from sb3_mib.engine.names import accepts_old_names
+from sb3_mib.engine.step import StepBatch
 from sb3_mib.nn import losses
 from sb3_mib.nn.encoders import sac_ae_weight_init
 from sb3_mib.nn.precision import Float32LayerNorm

@@ -106,6 +106,17 @@ class StepLoopSAC(SB3SAC):
         self._resolve_precision()
         self._compiled_update = None  # a compiled step runs in the precision it was traced in
 
+    def _choose_replay_buffer(self) -> None:
+        """Store each frame once (FrameStackReplayBuffer) when the env says how it stacks its frames."""
+        if self.replay_buffer_class is not None or self.env is None or not self._engine_trains:
+            return
+        # has_attr, not get_attr in a try: a SubprocVecEnv worker asked for a missing attribute dies (EOFError).
+        if not self.env.has_attr("frame_stack"):
+            return  # no stacking contract: SB3's DictReplayBuffer stores whole observations
+        frame_stacks = self.env.get_attr("frame_stack")
+        self.replay_buffer_class = FrameStackReplayBuffer
+        self.replay_buffer_kwargs = {"frame_stack": int(frame_stacks[0]), **self.replay_buffer_kwargs}
+
     def _resolve_precision(self) -> None:
         """Resolve the requested precision for this machine: when the model is built, and again when it is loaded (a
         model saved with ``"auto"`` on an AMX CPU trains in fp32 when loaded on an AVX2 one)."""

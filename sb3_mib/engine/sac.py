@@ -24,9 +24,7 @@ saved as ``representation_optimizer`` whatever the method.
 
 Defaults are the paper's (Table A.1 and the SAC-AE settings it inherits), not SB3's: lr 1e-3, buffer 100K, 1000
 random steps, batch 128, Q target EMA 0.01 and encoder EMA 0.05 every 2 gradient steps, actor and temperature
-updated every 2 gradient steps, initial temperature 0.1. The two intervals count gradient steps across ``train()``
-calls; with another policy SB3's ``train()`` counts within each call, so its target interval defaults to SB3's 1
-there (see ``target_update_interval``).
+updated every 2 gradient steps, initial temperature 0.1 (the intervals: see ``target_update_interval``).
 """
 
 from __future__ import annotations
@@ -44,28 +42,20 @@ from stable_baselines3.common.type_aliases import DictReplayBufferSamples, GymEn
 from stable_baselines3.sac.policies import SACPolicy
 
 from sb3_mib import hardware
-from sb3_mib.engine.buffers import FrameStackReplayBuffer
 from sb3_mib.engine.loop import StepLoopSAC
+from sb3_mib.engine.names import (
+    OLD_OPTIMIZER_NAMES,
+    OLD_RATE_NAMES,
+    accepts_old_names,
+    read_old_name,
+    rename_loaded_attributes,
+)
 from sb3_mib.engine.policies import SharedEncoderPolicy
-from sb3_mib.engine.step import StepBatch, accepts_old_names
+from sb3_mib.engine.step import StepBatch
 from sb3_mib.nn.augment import random_shift
 from sb3_mib.nn.precision import compute_dtype
 
 __all__ = ["SharedEncoderSAC"]
-
-
-# What the representation optimizer was saved as before the engine gave it one name (MIB's; DB's and MuMMI's).
-_OLD_OPTIMIZER_NAMES = ("mib_optimizer", "auxiliary_optimizer")
-# The representation's learning rate had one name per method before issue 25.
-_OLD_RATE_NAMES = ("mib_learning_rate", "db_learning_rate", "mummi_learning_rate")
-
-
-def old_names(cls: type) -> dict[str, str]:
-    """Old attribute or argument name -> its name now, for ``cls`` and its bases (:func:`accepts_old_names`)."""
-    names = {old: "representation_optimizer" for old in _OLD_OPTIMIZER_NAMES}
-    for klass in reversed(cls.__mro__):
-        names.update(getattr(klass.__dict__.get("__init__"), "_old_names", {}))
-    return names
 
 
 def _repeat(tensor: th.Tensor, copies: int) -> th.Tensor:
@@ -139,7 +129,7 @@ class SharedEncoderSAC(StepLoopSAC):
     _actor_params: list[th.Tensor]
     _representation_params: list[th.Tensor]
 
-    @accepts_old_names(**dict.fromkeys(_OLD_RATE_NAMES, "representation_learning_rate"))
+    @accepts_old_names(**dict.fromkeys(OLD_RATE_NAMES, "representation_learning_rate"))
     def __init__(
         self,
         policy: str | type[SACPolicy],
@@ -258,28 +248,11 @@ class SharedEncoderSAC(StepLoopSAC):
 
     # Set-up, and what a method adds to it.
 
-    def _choose_replay_buffer(self) -> None:
-        """Store each frame once (FrameStackReplayBuffer) when the env says how it stacks its frames."""
-        if self.replay_buffer_class is not None or self.env is None or not self._engine_trains:
-            return
-        # has_attr, not get_attr in a try: a SubprocVecEnv worker asked for a missing attribute dies (EOFError).
-        if not self.env.has_attr("frame_stack"):
-            return  # no stacking contract: SB3's DictReplayBuffer stores whole observations
-        frame_stacks = self.env.get_attr("frame_stack")
-        self.replay_buffer_class = FrameStackReplayBuffer
-        self.replay_buffer_kwargs = {"frame_stack": int(frame_stacks[0]), **self.replay_buffer_kwargs}
-
     def __getattr__(self, name: str) -> Any:
-        # Only for names not found otherwise: the old names of attributes (``model.mib_optimizer``).
-        new = old_names(type(self)).get(name)
-        if new is None:
-            raise AttributeError(f"{type(self).__name__!r} object has no attribute {name!r}")
-        return getattr(self, new)
+        return read_old_name(self, name)  # only for names not found otherwise: ``model.mib_optimizer``, ...
 
     def _setup_model(self) -> None:
-        for old, new in old_names(type(self)).items():  # a model saved under the old names
-            if old in self.__dict__:
-                self.__dict__[new] = self.__dict__.pop(old)
+        rename_loaded_attributes(self)  # a model saved under the old names
         self._resolve_precision()  # again on load: the loading machine's "auto"
         if self.precision != "fp32" and not self._engine_trains:
             raise ValueError(
@@ -517,7 +490,7 @@ class SharedEncoderSAC(StepLoopSAC):
             params = dict(load_path_or_dict)
         else:
             _, params, _ = load_from_zip_file(load_path_or_dict, device=device, load_data=False)
-        for old_name in _OLD_OPTIMIZER_NAMES:
+        for old_name in OLD_OPTIMIZER_NAMES:
             if old_name in params:
                 params["representation_optimizer"] = params.pop(old_name)
         if self.representation_optimizer is None:

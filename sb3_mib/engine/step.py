@@ -1,4 +1,4 @@
-"""What a gradient step hands a method's representation loss (:class:`StepBatch`), and the old names of arguments.
+"""What a gradient step hands a method's representation loss: :class:`StepBatch`.
 
 The engine draws the step's views once (DrQ's M shifted copies of o_t, K of o_{t+1}; the counts live in the engine
 only), encodes them once, and passes them all, so that a method's loss, whether it predicts the next step (MIB, DB,
@@ -7,13 +7,11 @@ MuMMI) or contrasts two views of the same step (CURL), needs no change to the en
 
 from __future__ import annotations
 
-import functools
-from collections.abc import Callable
-from typing import Any, NamedTuple, TypeVar
+from typing import NamedTuple
 
 import torch as th
 
-__all__ = ["StepBatch", "accepts_old_names"]
+__all__ = ["StepBatch"]
 
 
 class StepBatch(NamedTuple):
@@ -49,31 +47,3 @@ class StepBatch(NamedTuple):
     def first_next_inputs(self) -> dict[str, th.Tensor]:
         """The first shifted copy of o_{t+1} (``[B, ...]`` per key): the one the TD target's first copy reads."""
         return {key: value[: self.batch_size] for key, value in self.next_inputs.items()}
-
-
-InitT = TypeVar("InitT", bound=Callable[..., None])
-
-
-def accepts_old_names(**old_to_new: str) -> Callable[[InitT], InitT]:
-    """Decorate an algorithm's ``__init__`` so that it also takes the keyword arguments' old names.
-
-    ``@accepts_old_names(mib_learning_rate="representation_learning_rate")``: ``SAC(..., mib_learning_rate=1e-3)`` is
-    ``SAC(..., representation_learning_rate=1e-3)``. The names are recorded on the class (``old_names``, with its
-    bases'), where the engine finds them to read old attributes (``model.mib_learning_rate``) and the attributes of
-    models saved under the old names.
-    """
-
-    def decorate(init: InitT) -> InitT:
-        @functools.wraps(init)
-        def wrapper(self: Any, *args: Any, **kwargs: Any) -> None:
-            for old, new in old_to_new.items():
-                if old in kwargs:
-                    if new in kwargs:
-                        raise TypeError(f"{old!r} is the old name of {new!r}: pass one of them, not both.")
-                    kwargs[new] = kwargs.pop(old)
-            init(self, *args, **kwargs)
-
-        wrapper._old_names = dict(old_to_new)  # type: ignore[attr-defined]
-        return wrapper  # type: ignore[return-value]
-
-    return decorate
