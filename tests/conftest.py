@@ -133,6 +133,23 @@ TINY_BASELINE_POLICY_KWARGS = {
 }
 
 
+def registered(kind: str) -> list[str]:
+    """Names of the registry by kind, so that the tests' lists follow it: ``"baselines"`` (each baseline as it is
+    registered, not its variants), ``"mib"`` (MIB and its ablations, on the two sensors), ``"zoo"`` (the first method
+    of each rl-zoo3 algorithm)."""
+    from sb3_mib.registry import METHODS, zoo_methods
+
+    if kind == "baselines":
+        return [
+            n for n, m in METHODS.items() if m.algorithm_path.startswith("sb3_mib.baselines.") and set(m.kwargs) == {"policy"}
+        ]
+    if kind == "mib":
+        return [n for n, m in METHODS.items() if m.zoo_algo == "mib_sac" and not m.env_kwargs]
+    if kind == "zoo":
+        return [next(n for n, m in METHODS.items() if m.zoo_algo == algo) for algo in zoo_methods()]
+    raise ValueError(f"unknown kind {kind!r}")
+
+
 def tiny_policy_kwargs(name: str) -> dict:
     """Tiny policy_kwargs for any contender of the registry (a fresh copy)."""
     import copy

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 import torch as th
 import yaml
-from conftest import NoisyImageEnv, TinyMultimodalEnv, tiny_policy_kwargs
+from conftest import NoisyImageEnv, TinyMultimodalEnv, registered, tiny_policy_kwargs
 
 from sb3_mib import SAC
 from sb3_mib.baselines import (
@@ -27,19 +27,12 @@ from sb3_mib.baselines import (
 from sb3_mib.baselines.mummi_sac import mse_scores
 from sb3_mib.engine import sac as engine_sac
 from sb3_mib.engine.buffers import FrameStackReplayBuffer
-from sb3_mib.registry import CONTENDERS, METHODS, make, method_kwargs, zoo_methods
+from sb3_mib.registry import CONTENDERS, METHODS, make, method_kwargs
 
 BATCH = 32
-# From the registry: every baseline as it is registered (not its variants), and those whose features are the codes.
-BASELINES = [
-    name
-    for name, method in METHODS.items()
-    if method.algorithm_path.startswith("sb3_mib.baselines.") and set(method.kwargs) == {"policy"}
-]
+# From the registry: every baseline, and those whose features are the concatenated codes.
+BASELINES = registered("baselines")
 CONCAT_BASELINES = [name for name in BASELINES if not issubclass(METHODS[name].algorithm, MuMMISAC)]
-# One method per rl-zoo3 algorithm (its first entry), and MIB with its ablations on the two sensors.
-ZOO_METHODS = [next(name for name, method in METHODS.items() if method.zoo_algo == algo) for algo in zoo_methods()]
-MIB_ABLATIONS = [name for name, method in METHODS.items() if method.zoo_algo == "mib_sac" and not method.env_kwargs]
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
@@ -413,7 +406,7 @@ def test_zoo_registration_and_yaml(algo, algorithm, policy):
         assert getattr(model, key) == getattr(default, key), key
 
 
-@pytest.mark.parametrize("name", ZOO_METHODS)
+@pytest.mark.parametrize("name", registered("zoo"))
 def test_optuna_sampler_gives_arguments_that_build_the_algorithm(name):
     """Each sampler's names are constructor arguments, so a trial builds the contender it tunes; trial ids convert back."""
     optuna = pytest.importorskip("optuna")
@@ -428,7 +421,7 @@ def test_optuna_sampler_gives_arguments_that_build_the_algorithm(name):
         assert getattr(model, key) == value, key
 
 
-@pytest.mark.parametrize("name", MIB_ABLATIONS)
+@pytest.mark.parametrize("name", registered("mib"))
 def test_mib_and_its_ablations_by_name_train_save_and_load(name, tmp_path):
     model = make_tiny(name)
     model.learn(300)

@@ -12,7 +12,7 @@ import contextlib
 import numpy as np
 import pytest
 import torch as th
-from conftest import TinyMultimodalEnv, tiny_policy_kwargs
+from conftest import TinyMultimodalEnv, registered, tiny_policy_kwargs
 from stable_baselines3.common.logger import configure
 
 from sb3_mib import SAC
@@ -104,9 +104,7 @@ def test_inductor_step_matches_eager_for_mib(storage):
     assert_same_training("mib", {"fullgraph": True}, replay_buffer_kwargs={"storage": storage})
 
 
-@pytest.mark.parametrize(
-    "name", ["mib_non_kl", "mib_non_loss", "mib_non_img", "mib_non_prop", "vanilla_sac", "drq_sac", "db_sac", "mummi_sac"]
-)
+@pytest.mark.parametrize("name", [*registered("mib")[1:], *registered("baselines")])
 def test_each_contender_compiles_to_one_graph_with_eager_numbers(name):
     assert_same_training(name, AOT_EAGER)
 

@@ -98,3 +98,20 @@ def test_curl_is_an_rl_zoo3_algorithm_with_its_yaml():
 
     assert ALGOS["curl_sac"] is CURLSAC and "curl_sac" in SAMPLERS and "curl_sac" in ALGORITHMS
     assert "policy: CURLPolicy" in hyperparams_path("curl_sac").read_text()
+
+
+def test_rl_zoo3_trains_and_saves_curl_with_its_yaml(tmp_path):
+    pytest.importorskip("rl_zoo3")
+    from test_zoo import ENV_DIR, ENV_ID, ENV_KWARGS, HOOKED, run_python
+
+    tiny = "dict(net_arch=[32, 32], features_extractor_kwargs=dict(encoder_feature_dim=8, vector_hidden_dim=32))"
+    args = [
+        "--algo", "curl_sac", "--env", ENV_ID, "-n", "70", "--seed", "0", "-f", str(tmp_path), "--eval-freq", "35",
+        "--eval-episodes", "1", "--num-threads", "1", "--env-kwargs", *ENV_KWARGS,
+        "-params", "batch_size:16", "learning_starts:50", "buffer_size:500", f"policy_kwargs:{tiny}", "initial_burst:False",
+    ]  # fmt: skip
+    result = run_python("-c", HOOKED, "rl_zoo3.train", *args)
+    assert result.returncode == 0, result.stderr[-3000:]
+    model = CURLSAC.load(tmp_path / "curl_sac" / f"{ENV_DIR}_1" / f"{ENV_DIR}.zip", buffer_size=1)
+    assert model._n_updates == 70 - 50 and model.image_pad == 4  # the YAML's shift
+    assert model.representation_optimizer is not None and model.representation_optimizer.state

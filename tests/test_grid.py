@@ -14,6 +14,7 @@ from pathlib import Path
 import gymnasium as gym
 import numpy as np
 import pytest
+from conftest import registered
 
 from sb3_mib.experiments import grid
 from sb3_mib.experiments.callbacks import RunCheckpoint
@@ -347,7 +348,7 @@ def test_paper_profile_is_the_specs_grid():
     }  # fmt: skip
 
 
-@pytest.mark.parametrize("method", ["mib", "mib_non_img", "vanilla_sac", "drq_sac", "db_sac", "mummi_sac"])
+@pytest.mark.parametrize("method", ["mib", "mib_non_img", *registered("baselines")])
 def test_cpu_small_overrides_build_every_method_with_256_unit_layers(method):
     from conftest import TinyMultimodalEnv
     from torch import nn

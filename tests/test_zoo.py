@@ -84,8 +84,10 @@ def test_register_is_idempotent_and_fills_rl_zoo3():
     register()
     register()
     assert ALGOS["mib_sac"] is sb3_mib.SAC
-    for algo in ("mib_sac", "vanilla_sac", "drq_sac", "db_sac", "mummi_sac"):
-        assert algo in HYPERPARAMS_SAMPLER and algo in HYPERPARAMS_CONVERTER
+    from sb3_mib.registry import zoo_methods
+
+    for algo, method in zoo_methods().items():
+        assert ALGOS[algo] is method.algorithm and algo in HYPERPARAMS_SAMPLER and algo in HYPERPARAMS_CONVERTER
     assert ExperimentManager._sb3_mib_patched
 
 
