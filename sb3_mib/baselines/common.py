@@ -30,7 +30,7 @@ from typing import Any, ClassVar
 import torch as th
 from gymnasium import spaces
 from stable_baselines3.common.torch_layers import BaseFeaturesExtractor
-from stable_baselines3.common.type_aliases import GymEnv, Schedule
+from stable_baselines3.common.type_aliases import Schedule
 
 from sb3_mib.engine.policies import SharedEncoderPolicy
 from sb3_mib.engine.sac import SharedEncoderSAC
@@ -100,28 +100,19 @@ class ConcatSAC(SharedEncoderSAC):
     """SAC-AE-style SAC on :class:`ConcatPolicy` (the engine's step; DrQ's K/M averaging is the engine's
     ``target_augmentations`` and ``q_augmentations``).
 
-    Defaults are the paper's SAC settings (the engine's), without random shift; no representation loss here:
+    Defaults are the paper's SAC settings and MIB's random shift (pad 4), the engine's; no representation loss here:
     subclasses add one through :meth:`~sb3_mib.engine.sac.SharedEncoderSAC._representation_loss`.
 
     :param policy: the policy (``"ConcatPolicy"``)
     :param env: the training env
-    :param image_pad: random-shift padding in pixels for image keys (0 turns augmentation off)
-    :param kwargs: the engine's (:class:`~sb3_mib.engine.sac.SharedEncoderSAC`) other arguments: ``encoder_tau``,
+    :param kwargs: the engine's (:class:`~sb3_mib.engine.sac.SharedEncoderSAC`) other arguments: ``image_pad``,
+        ``encoder_tau``,
         ``target_augmentations``, ``q_augmentations``, ``actor_update_interval``, ``compile`` and
         :class:`stable_baselines3.SAC`'s
     """
 
     engine_policy: ClassVar[type[SharedEncoderPolicy]] = ConcatPolicy
     policy: ConcatPolicy  # type: ignore[assignment]
-
-    def __init__(
-        self,
-        policy: str | type[ConcatPolicy],
-        env: GymEnv | str,
-        image_pad: int = 0,
-        **kwargs: Any,
-    ):
-        super().__init__(policy, env, image_pad=image_pad, **kwargs)
 
     def _setup_model(self) -> None:
         if not issubclass(self.policy_class, self.engine_policy):

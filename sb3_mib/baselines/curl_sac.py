@@ -28,7 +28,7 @@ from typing import Any
 
 import torch as th
 from gymnasium import spaces
-from stable_baselines3.common.type_aliases import GymEnv, Schedule
+from stable_baselines3.common.type_aliases import Schedule
 from torch import nn
 
 from sb3_mib.baselines.common import ConcatPolicy, ConcatSAC
@@ -74,16 +74,12 @@ class CURLSAC(ConcatSAC):
 
     :param policy: the policy (``"CURLPolicy"``)
     :param env: the training env
-    :param image_pad: random-shift padding in pixels (4)
-    :param kwargs: :class:`~sb3_mib.baselines.common.ConcatSAC`'s other arguments (``representation_learning_rate``:
-        the CURL optimizer's, 1e-4, MIB's)
+    :param kwargs: :class:`~sb3_mib.baselines.common.ConcatSAC`'s arguments (``image_pad``: the random shift that
+        makes the two views, 4; ``representation_learning_rate``: the CURL optimizer's, 1e-4, MIB's)
     """
 
     engine_policy = CURLPolicy
     policy: CURLPolicy  # type: ignore[assignment]
-
-    def __init__(self, policy: str | type[CURLPolicy], env: GymEnv | str, image_pad: int = 4, **kwargs: Any):
-        super().__init__(policy, env, image_pad=image_pad, **kwargs)
 
     def _representation_loss(self, step: StepBatch, metrics: dict[str, th.Tensor]) -> th.Tensor:
         """CURL's InfoNCE between the step's image codes of o_t and the target encoder's of another shift of o_t."""

@@ -119,7 +119,6 @@ class DBSAC(ConcatSAC):
     :param kl_coef: weight of the KL term (DB: 0.1)
     :param contrastive_coef: weight of the InfoNCE term (DB: 0.01)
     :param likelihood_coef: weight of the Gaussian negative log-likelihood of the next codes (DB's "L2" term, 0.1)
-    :param image_pad: random-shift padding in pixels (4)
     :param kwargs: :class:`~sb3_mib.baselines.common.ConcatSAC`'s other arguments (``representation_learning_rate``:
         the DB optimizer's, 1e-4, MIB's)
 
@@ -138,13 +137,12 @@ class DBSAC(ConcatSAC):
         kl_coef: float = 0.1,
         contrastive_coef: float = 0.01,
         likelihood_coef: float = 0.1,
-        image_pad: int = 4,
         **kwargs: Any,
     ):
         if min(kl_coef, contrastive_coef, likelihood_coef) < 0:
             raise ValueError(f"DB's loss weights must be >= 0, got {kl_coef}, {contrastive_coef}, {likelihood_coef}.")
         self.kl_coef, self.contrastive_coef, self.likelihood_coef = kl_coef, contrastive_coef, likelihood_coef
-        super().__init__(policy, env, image_pad=image_pad, **kwargs)
+        super().__init__(policy, env, **kwargs)
 
     def _representation_loss(self, step: StepBatch, metrics: dict[str, th.Tensor]) -> th.Tensor:
         """The DB loss of the module docstring on one minibatch (the first augmented copy of the next observations)."""

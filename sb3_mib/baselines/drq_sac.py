@@ -32,7 +32,6 @@ class DrQSAC(ConcatSAC):
 
     :param policy: the policy (``"ConcatPolicy"``)
     :param env: the training env
-    :param image_pad: random-shift padding in pixels (4)
     :param target_augmentations: K, augmented next observations averaged in the target (2)
     :param q_augmentations: M, augmented observations averaged in the Q loss (2)
     :param encoder_tau: EMA rate of the target encoder (0.01: DrQ updates the whole critic target at one rate)
@@ -45,7 +44,6 @@ class DrQSAC(ConcatSAC):
         self,
         policy: str | type[ConcatPolicy],
         env: GymEnv | str,
-        image_pad: int = 4,
         target_augmentations: int = 2,
         q_augmentations: int = 2,
         encoder_tau: float = 0.01,
@@ -54,7 +52,6 @@ class DrQSAC(ConcatSAC):
         super().__init__(
             policy,
             env,
-            image_pad=image_pad,
             target_augmentations=target_augmentations,
             q_augmentations=q_augmentations,
             encoder_tau=encoder_tau,

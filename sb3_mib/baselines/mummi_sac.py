@@ -292,7 +292,6 @@ class MuMMISAC(ConcatSAC):
     :param contrastive_temperature: divides the kernel's squared distances between unit codes (0.2)
     :param modality_weights: per-key weights of the InfoNCE terms, on top of ``contrastive_coef``; keys left out
         weigh 1 (MuMMI: 0.001 for touch)
-    :param image_pad: random-shift padding in pixels (4)
     :param kwargs: :class:`~sb3_mib.baselines.common.ConcatSAC`'s other arguments (``representation_learning_rate``:
         the MuMMI optimizer's, 1e-4, MIB's; ``mummi_learning_rate``, its old name, is accepted)
     """
@@ -309,7 +308,6 @@ class MuMMISAC(ConcatSAC):
         free_nats: float = 3.0,
         contrastive_temperature: float = 0.2,
         modality_weights: Mapping[str, float] | None = None,
-        image_pad: int = 4,
         **kwargs: Any,
     ):
         if min(contrastive_coef, kl_coef, free_nats) < 0:
@@ -323,7 +321,7 @@ class MuMMISAC(ConcatSAC):
         self.contrastive_coef, self.kl_coef, self.free_nats = contrastive_coef, kl_coef, free_nats
         self.contrastive_temperature = contrastive_temperature
         self.modality_weights = None if modality_weights is None else dict(modality_weights)
-        super().__init__(policy, env, image_pad=image_pad, **kwargs)
+        super().__init__(policy, env, **kwargs)
 
     def _setup_model(self) -> None:
         super()._setup_model()
