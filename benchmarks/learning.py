@@ -59,7 +59,7 @@ from sb3_mib.experiments.scores import all_tasks_summary, final_scores, final_su
 from sb3_mib.experiments.statistics import summarize
 from sb3_mib.experiments.tables import iqm_table, paper_table, robustness_table
 from sb3_mib.experiments.zoo_runs import env_folder_name
-from sb3_mib.registry import CONTENDERS, small_widths
+from sb3_mib.registry import METHODS, small_widths
 
 HURDLE_TASKS = (
     "sb3_mib/HurdleWalkerWalk-v0",
@@ -151,7 +151,7 @@ def grid_specs(
     The ``None`` arguments keep the profile's values.
 
     :param small: shrink the hidden layers (the cpu-small profile)
-    :param env_kwargs: env options merged over the profile's and each method's own (``CONTENDERS[m].env_kwargs``)
+    :param env_kwargs: env options merged over the profile's and each method's own (``METHODS[m].env_kwargs``)
     :param params: constructor arguments merged over the profile's
     """
     specs = []
@@ -173,7 +173,7 @@ def grid_specs(
                         env_steps=profile.env_steps[task] if env_steps is None else env_steps,
                         eval_every=profile.eval_every if eval_every is None else eval_every,
                         eval_episodes=profile.eval_episodes if eval_episodes is None else eval_episodes,
-                        env_kwargs={**profile.env_kwargs, **CONTENDERS[method].env_kwargs, **(env_kwargs or {})},
+                        env_kwargs={**profile.env_kwargs, **METHODS[method].env_kwargs, **(env_kwargs or {})},
                         overrides=overrides,
                         device=device,
                     )
@@ -208,7 +208,7 @@ def build_parser() -> argparse.ArgumentParser:
     """The command line."""
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--profile", choices=sorted(PROFILES), default="cpu-small", help="budgets and grid (cpu-small)")
-    parser.add_argument("--methods", nargs="+", choices=sorted(CONTENDERS), help="override the profile's methods")
+    parser.add_argument("--methods", nargs="+", choices=sorted(METHODS), help="override the profile's methods")
     parser.add_argument("--tasks", nargs="+", help="override the profile's tasks (env ids)")
     parser.add_argument("--seeds", nargs="+", type=int, help="override the profile's seeds")
     parser.add_argument("--env-steps", type=int, help="override the budget, in ENVIRONMENT steps")

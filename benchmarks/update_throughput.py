@@ -7,7 +7,7 @@ Variants, all at the paper's batch (128) and observation (9x84x84 uint8 image + 
   (d) stable_baselines3.SAC(..., features_extractor_class=MIBExtractor)   stock SB3 on the same encoder
 Targets (issue 3): (a)/(b) <= 1.3 and (a) at least 1.25x faster than (d).
 
-With ``--compile`` it measures instead each contender eager against ``compile=True`` (issue 11), for MIB, Non-Loss
+With ``--compile`` it measures instead each method eager against ``compile=True`` (issue 11), for MIB, Non-Loss
 and the baselines (``--methods``); the target on CPU is compiled / eager >= 1.1 for MIB, on a GPU >= 10x the eager
 path. It also reports the compile time (the first two gradient steps: both variants of the step).
 
@@ -15,10 +15,10 @@ path. It also reports the compile time (the first two gradient steps: both varia
     python benchmarks/update_throughput.py --steps 200 --device cuda
     python benchmarks/update_throughput.py --compile --device cpu --methods mib,mib_non_loss
     python benchmarks/update_throughput.py --actor-pass
-    python benchmarks/update_throughput.py --precision fp32 bf16            # every contender, eager
+    python benchmarks/update_throughput.py --precision fp32 bf16            # every method, eager
     python benchmarks/update_throughput.py --precision fp32 bf16 --compile  # and each one compiled
 
-With ``--precision`` it measures each contender (``--methods``) in each precision (issue 16), eager and, with
+With ``--precision`` it measures each method (``--methods``) in each precision (issue 16), eager and, with
 ``--compile``, compiled too. The target on this CPU: MIB bf16 eager at least 3x MIB fp32 eager, and bf16 compiled
 faster than bf16 eager. Besides the ratio of the medians it reports the paired one, the median over rounds of each
 round's bf16 / fp32 (timed back to back, so that a drift of the machine's own speed cancels out; this 2-core CPU's
@@ -236,9 +236,9 @@ def main() -> None:
     parser.add_argument("--batch-size", type=int, default=128)
     parser.add_argument("--device", default="auto")
     parser.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: torch's choice)")
-    parser.add_argument("--compile", action="store_true", help="eager against compile=True, per contender")
+    parser.add_argument("--compile", action="store_true", help="eager against compile=True, per method")
     parser.add_argument("--actor-pass", action="store_true", help="SAC-AE's order against the previous one (issue 17)")
-    parser.add_argument("--methods", default=",".join(COMPILE_METHODS), help="contenders of --compile and --precision")
+    parser.add_argument("--methods", default=",".join(COMPILE_METHODS), help="methods of --compile and --precision")
     parser.add_argument("--precision", nargs="+", choices=["auto", "fp32", "bf16"], default=None, help="precisions to compare")
     parser.add_argument("--tf32", choices=["default", "on", "off"], default="default", help="TF32 matmuls and convs on CUDA")
     parser.add_argument("--output", type=Path, default=None, help="JSON results (default: benchmarks/results/...)")

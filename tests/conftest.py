@@ -154,10 +154,10 @@ def tiny_policy_kwargs(name: str) -> dict:
     """Tiny policy_kwargs for any contender of the registry (a fresh copy)."""
     import copy
 
-    from sb3_mib.baselines import CONTENDERS
     from sb3_mib.mib.sac import SAC
+    from sb3_mib.registry import METHODS
 
-    if CONTENDERS[name].algorithm is SAC:
+    if METHODS[name].algorithm is SAC:
         return copy.deepcopy(TINY_POLICY_KWARGS)
     return copy.deepcopy(TINY_BASELINE_POLICY_KWARGS.get(name, TINY_CONCAT_POLICY_KWARGS))
 

@@ -27,7 +27,7 @@ from sb3_mib.baselines import (
 from sb3_mib.baselines.mummi_sac import mse_scores
 from sb3_mib.engine import sac as engine_sac
 from sb3_mib.engine.buffers import FrameStackReplayBuffer
-from sb3_mib.registry import CONTENDERS, METHODS, make, method_kwargs
+from sb3_mib.registry import METHODS, make, method_kwargs
 
 BATCH = 32
 # From the registry: every baseline, and those whose features are the concatenated codes.
@@ -295,9 +295,9 @@ def test_mummi_loss_is_the_kl_with_free_nats_plus_the_weighted_infonce_terms():
 
 
 def test_registry_names_reach_the_right_switches():
-    assert set(CONTENDERS) >= {"mib", "mib_non_kl", "mib_non_loss", "mib_non_img", "mib_non_prop", "vanilla_sac", "drq_sac"}
-    models = {name: make_tiny(name) for name in CONTENDERS if not CONTENDERS[name].env_kwargs}  # the tiny env's keys
-    four = CONTENDERS["mib_four_sensors"]
+    assert set(METHODS) >= {"mib", "mib_non_kl", "mib_non_loss", "mib_non_img", "mib_non_prop", "vanilla_sac", "drq_sac"}
+    models = {name: make_tiny(name) for name in METHODS if not METHODS[name].env_kwargs}  # the tiny env's keys
+    four = METHODS["mib_four_sensors"]
     assert four.env_kwargs["sensors"] == ("image", "depth", "proprio", "touch") and four.algorithm is SAC
     assert four.kwargs["policy_kwargs"] == {"image_keys": ("image", "depth"), "vector_keys": ("proprio", "touch")}
     for name in ("mib", "mib_non_kl", "mib_non_loss", "mib_non_img", "mib_non_prop"):
@@ -321,7 +321,7 @@ def test_registry_names_reach_the_right_switches():
     assert type(mummi) is MuMMISAC and isinstance(mummi.policy.encoder, PoEExtractor)
     assert (mummi.image_pad, mummi.contrastive_coef, mummi.representation_learning_rate) == (4, 1.0, 1e-4)
     # Every rl-zoo3 algorithm of the registry has its YAML, and every YAML its algorithm.
-    zoo_algos = {CONTENDERS[name].zoo_algo for name in CONTENDERS}
+    zoo_algos = {METHODS[name].zoo_algo for name in METHODS}
     yamls = {path.stem for path in (Path(__file__).resolve().parents[1] / "hyperparams").glob("*.yml")}
     assert zoo_algos == yamls and {"mib_sac", "vanilla_sac", "drq_sac", "db_sac", "mummi_sac", "curl_sac"} <= zoo_algos
 
@@ -330,7 +330,7 @@ def test_registry_merges_shared_kwargs_and_refuses_to_undo_a_switch():
     algorithm, kwargs = method_kwargs("mib_non_img", policy_kwargs={"net_arch": [8]}, seed=3)
     assert algorithm is SAC
     assert kwargs == {"policy": "MIBPolicy", "policy_kwargs": {"net_arch": [8], "image_keys": ()}, "seed": 3}
-    assert CONTENDERS["mib_non_img"].kwargs["policy_kwargs"] == {"image_keys": ()}  # the registry entry is untouched
+    assert METHODS["mib_non_img"].kwargs["policy_kwargs"] == {"image_keys": ()}  # the registry entry is untouched
     with pytest.raises(ValueError, match="mib_non_kl"):
         method_kwargs("mib_non_kl", kl_coef=1e-4)
     with pytest.raises(KeyError, match="known"):
@@ -412,7 +412,7 @@ def test_optuna_sampler_gives_arguments_that_build_the_algorithm(name):
     optuna = pytest.importorskip("optuna")
     from sb3_mib.zoo import SAMPLERS, convert_sampled_params
 
-    contender = CONTENDERS[name]
+    contender = METHODS[name]
     trial = optuna.create_study(sampler=optuna.samplers.RandomSampler(seed=0)).ask()
     params = SAMPLERS[contender.zoo_algo](trial, n_actions=2, n_envs=1, additional_args={})
     assert params and convert_sampled_params(trial.params) == params
@@ -427,7 +427,7 @@ def test_mib_and_its_ablations_by_name_train_save_and_load(name, tmp_path):
     model.learn(300)
     assert model._n_updates == 200
     model.save(tmp_path / "model.zip")
-    loaded = CONTENDERS[name].algorithm.load(tmp_path / "model.zip", env=TinyMultimodalEnv())
+    loaded = METHODS[name].algorithm.load(tmp_path / "model.zip", env=TinyMultimodalEnv())
     # The switch that makes the ablation survives the round trip.
     assert (loaded.kl_coef, loaded.mib_loss) == (model.kl_coef, model.mib_loss)
     assert loaded.policy.encoder.encoders.keys() == model.policy.encoder.encoders.keys()

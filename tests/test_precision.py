@@ -12,9 +12,9 @@ from stable_baselines3.common.logger import configure
 from stable_baselines3.common.vec_env import DummyVecEnv
 
 from sb3_mib import SAC
-from sb3_mib.baselines import CONTENDERS, make
 from sb3_mib.engine.loop import NonFiniteMetricError
 from sb3_mib.nn.precision import Float32LayerNorm, autocast, check_precision, float32
+from sb3_mib.registry import METHODS, make
 
 BATCH = 32
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
@@ -95,7 +95,7 @@ def compare_one_minibatch(name: str, tf32: bool = False, **overrides) -> None:
         assert cosine > GRADIENT_COSINE, (role, cosine)
 
 
-@pytest.mark.parametrize("name", sorted(name for name, contender in CONTENDERS.items() if not contender.env_kwargs))
+@pytest.mark.parametrize("name", sorted(name for name, contender in METHODS.items() if not contender.env_kwargs))
 def test_bf16_losses_and_gradients_match_fp32_on_one_minibatch(name):
     compare_one_minibatch(name)
 

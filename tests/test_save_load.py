@@ -12,7 +12,7 @@ from conftest import TINY_POLICY_KWARGS, TinyMultimodalEnv
 from stable_baselines3.common.save_util import load_from_zip_file
 
 from sb3_mib import SAC
-from sb3_mib.registry import CONTENDERS
+from sb3_mib.registry import METHODS
 
 DATA = Path(__file__).parent / "data"
 
@@ -106,7 +106,7 @@ def test_models_saved_before_the_engine_still_load(name):
     path = DATA / f"pre_engine_{name}.zip"
     _, saved, _ = load_from_zip_file(path, device="cpu", load_data=False)
     old_name = "mib_optimizer" if name == "mib" else "auxiliary_optimizer"
-    algorithm = CONTENDERS[name].algorithm
+    algorithm = METHODS[name].algorithm
     loaded = algorithm.load(path, env=TinyMultimodalEnv(), device="cpu")
     for key, value in saved["policy"].items():
         assert th.equal(loaded.policy.state_dict()[key], value), key

@@ -372,9 +372,9 @@ def test_mib_trains_on_four_sensors(tmp_path: Path, one_torch_thread: None) -> N
 
 
 def test_the_registrys_four_sensor_mib_trains_on_the_env_options_it_names(one_torch_thread: None) -> None:
-    from sb3_mib.baselines import CONTENDERS, make
+    from sb3_mib.registry import METHODS, make
 
-    contender = CONTENDERS["mib_four_sensors"]
+    contender = METHODS["mib_four_sensors"]
     env = gym.make("sb3_mib/HurdleWalkerWalk-v0", image_size=32, action_repeat=50, **FAST, **contender.env_kwargs)
     model = make(
         "mib_four_sensors",

@@ -1,4 +1,4 @@
-"""The paper's baselines as SB3 algorithms built from MIB's encoders, and the registry of all contenders by name.
+"""The paper's baselines as SB3 algorithms built from MIB's encoders, and where every method is found by name.
 
 - :class:`VanillaSAC` (``vanilla_sac``): concatenated image and proprio codes, encoders trained by the critic alone.
 - :class:`DrQSAC` (``drq_sac``): the same with DrQ's random shift and K = M = 2 target/Q averaging.

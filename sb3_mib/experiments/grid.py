@@ -1,4 +1,4 @@
-"""Grids of contenders x tasks x seeds: one training run per cell, evaluated every N environment steps.
+"""Grids of methods x tasks x seeds: one training run per cell, evaluated every N environment steps.
 
 The engine behind ``benchmarks/learning.py``; usable on its own to put a new method beside MIB::
 
@@ -6,7 +6,7 @@ The engine behind ``benchmarks/learning.py``; usable on its own to put a new met
     specs = [RunSpec("mib", "sb3_mib/HurdleWalkerWalk-v0", seed, env_steps=20_000, eval_every=4_000) for seed in (0, 1)]
     results = run_grid(specs, "grid_out")                  # one process; ray_local=2 or ray_address="auto" for Ray
 
-Each run trains one contender of :mod:`sb3_mib.registry` and evaluates it with SB3's
+Each run trains one method of :mod:`sb3_mib.registry` and evaluates it with SB3's
 :class:`~stable_baselines3.common.callbacks.EvalCallback` (deterministic actions, on an env of its own) before
 training and then every ``eval_every`` ENVIRONMENT steps. A finished run is written as one JSON file; a grid
 that is started again skips the runs already written, and resumes a run in flight from its checkpoint (the
@@ -51,14 +51,14 @@ from sb3_mib.experiments.zoo_runs import env_folder_name
 class RunSpec:
     """One cell of a grid.
 
-    :param method: a name of :data:`sb3_mib.registry.CONTENDERS` (``"mib"``, ``"vanilla_sac"``, ...)
+    :param method: a name of :data:`sb3_mib.registry.METHODS` (``"mib"``, ``"vanilla_sac"``, ...)
     :param task: env id
     :param seed: training seed (the evaluation env is seeded with ``seed + 10_000``)
     :param env_steps: training budget in ENVIRONMENT steps (agent steps x action repeat, the paper's unit)
     :param eval_every: evaluation period in environment steps
     :param eval_episodes: episodes per evaluation (the paper: 10)
     :param env_kwargs: options of ``gymnasium.make`` for the training and the evaluation env
-    :param overrides: constructor arguments of the contender (batch size, policy_kwargs, ...)
+    :param overrides: constructor arguments of the method (batch size, policy_kwargs, ...)
     :param device: torch device
     """
 
@@ -185,9 +185,9 @@ def load_final_model(spec: RunSpec, path: Path) -> Any:
     :param spec: the run (its method names the class)
     :param path: the ``.zip`` file
     """
-    from sb3_mib.registry import CONTENDERS
+    from sb3_mib.registry import METHODS
 
-    return load_for_evaluation(CONTENDERS[spec.method].algorithm, path, spec.device)
+    return load_for_evaluation(METHODS[spec.method].algorithm, path, spec.device)
 
 
 def _make_env(spec: RunSpec) -> Any:

@@ -32,13 +32,13 @@ def format_ratio(value: float) -> str:
 
 
 def method_label(method: str) -> str:
-    """A contender's name in the tables and legends (``mib`` -> ``MIB``); any other name as it is.
+    """A method's name in the tables and legends (``mib`` -> ``MIB``); any other name as it is.
 
-    :param method: a name of :data:`sb3_mib.registry.CONTENDERS`, or a label already.
+    :param method: a name of :data:`sb3_mib.registry.METHODS`, or a label already.
     """
-    from sb3_mib.registry import CONTENDERS
+    from sb3_mib.registry import METHODS
 
-    return CONTENDERS[method].label if method in CONTENDERS else method
+    return METHODS[method].label if method in METHODS else method
 
 
 def _seeds_note(estimate: Estimate, text: str) -> str:
