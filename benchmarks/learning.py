@@ -1,6 +1,6 @@
 """The learning benchmark: methods x tasks x seeds, each run evaluated every N environment steps.
 
-    python benchmarks/learning.py --profile cpu-small                   # MIB and Vanilla SAC, ~1 h on 2 CPU cores
+    python benchmarks/learning.py --profile cpu-small                   # MIB, Vanilla SAC and CURL, 2 seeds, 2 CPU cores
     python benchmarks/learning.py --profile paper --ray-address auto    # the paper's grid, spread over a Ray cluster
     python benchmarks/learning.py --profile paper --methods mib db_sac --tasks sb3_mib/HurdleWalkerRun-v0 --seeds 0 1
 
@@ -29,7 +29,8 @@ Profiles (budgets in ENVIRONMENT steps, agent steps x action repeat, the paper's
     or 512 (cheetah, ant). A GPU job (on Ray, each run reserves one GPU unless ``--gpus-per-run`` says
     otherwise): on 2 CPU cores one run is 1 to 3 days of updates.
 ``cpu-small``
-    Sized to finish MIB and Vanilla SAC on Hurdle Walker Walk with 2 seeds in under 60 minutes on 2 CPU cores:
+    MIB, Vanilla SAC and CURL on Hurdle Walker Walk with 2 seeds (sized for MIB and Vanilla SAC to finish in under
+    60 minutes on 2 CPU cores, two runs at a time; a run took 30 to 70 minutes on the CPUs measured):
     16K environment steps (8K agent steps; the paper uses 500K), evaluation every 4K steps over 10 episodes,
     48x48 images with fast rendering (no shadows, reflections or multisampling), batch 64, every hidden layer
     256 units (the 1024-unit actor, critic, fusion and projection MLPs and the 512-unit proprio encoder), 500
@@ -120,7 +121,7 @@ PROFILES: dict[str, Profile] = {
         gpus_per_run=1.0,
     ),
     "cpu-small": Profile(
-        methods=("mib", "vanilla_sac"),
+        methods=("mib", "vanilla_sac", "curl_sac"),
         tasks=("sb3_mib/HurdleWalkerWalk-v0",),
         seeds=(0, 1),
         env_steps={task: 16_000 for task in HURDLE_TASKS},

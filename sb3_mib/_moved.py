@@ -74,6 +74,10 @@ class _MovedModules:  # an importlib finder and loader by duck typing (importlib
         module.__doc__ = f"Moved to {', '.join(homes)}; this name is kept for saved models, YAML files and old imports."
 
         def __getattr__(name: str) -> Any:
+            if name == "__all__":  # ``from sb3_mib.encoders import *``: every home's public names
+                return sorted({n for home in homes for n in _public(importlib.import_module(home))})
+            if name.startswith("__"):
+                raise AttributeError(f"module {module.__name__!r} (now {', '.join(homes)}) has no attribute {name!r}")
             for home in homes:
                 value = getattr(importlib.import_module(home), name, _MISSING)
                 if value is not _MISSING:
@@ -88,6 +92,12 @@ class _MovedModules:  # an importlib finder and loader by duck typing (importlib
 
 
 _MISSING = object()
+
+
+def _public(module: types.ModuleType) -> list[str]:
+    return list(getattr(module, "__all__", [name for name in vars(module) if not name.startswith("_")]))
+
+
 _FINDER = _MovedModules()
 
 

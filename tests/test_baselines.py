@@ -350,12 +350,7 @@ def test_bad_arguments_get_clear_errors():
 
 @pytest.mark.parametrize(
     "algo, algorithm, policy",
-    [
-        ("vanilla_sac", VanillaSAC, "ConcatPolicy"),
-        ("drq_sac", DrQSAC, "ConcatPolicy"),
-        ("db_sac", DBSAC, "DBPolicy"),
-        ("mummi_sac", MuMMISAC, "MuMMIPolicy"),
-    ],
+    [(METHODS[name].zoo_algo, METHODS[name].algorithm, METHODS[name].policy) for name in registered("baselines")],
 )
 def test_zoo_registration_and_yaml(algo, algorithm, policy):
     pytest.importorskip("rl_zoo3")

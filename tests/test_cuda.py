@@ -59,11 +59,11 @@ def test_gpu_resident_buffer_gives_the_host_buffers_batches(n_envs):
     assert sampled.observations["image"].is_cuda and sampled.observations["image"].dtype == th.uint8
 
 
-@pytest.mark.parametrize("name", ["mib", *registered("baselines")[1:]])  # vanilla_sac: drq_sac's step with K = M = 1
+@pytest.mark.parametrize("name", ["mib", *(n for n in registered("baselines") if n != "vanilla_sac")])  # DrQ's, K=M=1
 def test_bf16_losses_and_gradients_match_fp32_on_cuda(name):
     compare_one_minibatch(name, device="cuda")
 
 
-@pytest.mark.parametrize("name", ["mib", *registered("baselines")[1:]])  # vanilla_sac: drq_sac's step with K = M = 1
+@pytest.mark.parametrize("name", ["mib", *(n for n in registered("baselines") if n != "vanilla_sac")])  # DrQ's, K=M=1
 def test_tf32_losses_and_gradients_match_fp32_on_cuda(name):
     compare_one_minibatch(name, tf32=True, device="cuda")

@@ -142,7 +142,7 @@ def upward_imports(graph: dict[str, set[str]]) -> list[str]:
     for module, imported in sorted(graph.items()):
         if module == "sb3_mib" or module in INDEPENDENT:
             continue
-        for target in sorted(imported - INDEPENDENT - {"sb3_mib"}):
+        for target in sorted(imported - INDEPENDENT):  # the package itself counts as the commands (its lazy SAC, ...)
             low, high = layer_of(module), layer_of(target)
             # The tasks are a side of their own: they may ask the machine, never the algorithm (nn and above).
             if order.index(high) > order.index(low) or (low == "tasks" and high != "tasks" and high != "machine"):

@@ -126,5 +126,52 @@ def test_kl_coef_and_precision_set_after_construction_round_trip(tmp_path):
     model.save(tmp_path / "model.zip")
     loaded = SAC.load(tmp_path / "model.zip", env=TinyMultimodalEnv())
     assert (loaded.kl_coef, loaded.precision, loaded.requested_precision) == (3e-3, "bf16", "bf16")
+    model._compiled_update = object()  # as if a compiled step had been traced in bf16
     model.precision = "fp32"
-    assert model.precision == "fp32" and model._compiled_update is None
+    assert model.precision == "fp32" and model._compiled_update is None  # traced again, in the new precision
+
+
+def test_old_names_also_set_and_a_loads_new_name_wins_over_the_files_old_one(tmp_path):
+    db = make("db_sac", TinyMultimodalEnv(), buffer_size=100, policy_kwargs=tiny_policy_kwargs("db_sac"))
+    db.kl_weight = 0.7  # an old attribute name sets the new one
+    assert db.kl_coef == 0.7 and "kl_weight" not in vars(db)
+    loaded = SAC.load(DATA / "pre_engine_mib.zip", env=TinyMultimodalEnv(), device="cpu", representation_learning_rate=5e-4)
+    assert loaded.representation_learning_rate == 5e-4  # the file holds mib_learning_rate; the keyword wins
+    star: dict = {}
+    exec("from sb3_mib.encoders import *", star)
+    assert {"ConvEncoder", "modality_encoders", "MIBExtractor"} <= set(star)
+
+
+def test_the_mib_loss_switched_on_by_load_and_a_repeated_switch_keeps_the_optimizer(tmp_path):
+    model = tiny_mib(mib_loss=False)
+    model.learn(48)
+    model.save(tmp_path / "non_loss.zip")
+    loaded = SAC.load(tmp_path / "non_loss.zip", env=TinyMultimodalEnv(), mib_loss=True)
+    assert loaded.mib_loss and loaded.representation_optimizer is not None
+    loaded.learn(48)  # a fresh buffer: 16 updates once it holds learning_starts steps
+    optimizer = loaded.representation_optimizer
+    loaded.mib_loss = True  # no change: the Adam keeps its moments
+    assert loaded.representation_optimizer is optimizer and optimizer.state
+
+
+def test_bf16_is_refused_at_once_for_a_policy_the_engine_does_not_train():
+    model = SAC("MultiInputPolicy", TinyMultimodalEnv(size=36), buffer_size=100)  # NatureCNN's smallest image
+    with pytest.raises(ValueError, match="does not train MultiInputPolicy"):
+        model.precision = "bf16"
+    assert model.precision == "fp32"
+
+
+def test_mib_contrasts_the_first_copy_of_the_next_observations_whatever_k(monkeypatch):
+    from sb3_mib.nn import losses
+
+    shapes = []
+    real = losses.bilinear_scores
+
+    def recorded(queries, keys, weight):
+        shapes.append((queries.shape[0], keys.shape[0]))
+        return real(queries, keys, weight)
+
+    monkeypatch.setattr(losses, "bilinear_scores", recorded)
+    model = tiny_mib(target_augmentations=2, q_augmentations=2)
+    model.learn(40)
+    assert shapes and set(shapes) == {(16, 16)}  # B x B, not B x K*B

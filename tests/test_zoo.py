@@ -111,7 +111,7 @@ def test_hyperparams_yaml_matches_the_spec():
         assert params["policy"] == "MIBPolicy"
         assert (params["buffer_size"], params["learning_starts"], params["learning_rate"]) == (100_000, 1000, 1e-3)
         assert (params["tau"], params["encoder_tau"]) == (0.01, 0.05)
-        assert (params["mib_learning_rate"], params["kl_coef"]) == (1e-4, 1e-4)
+        assert (params["representation_learning_rate"], params["kl_coef"]) == (1e-4, 1e-4)
         assert params["ent_coef"] == "auto_0.1" and params["target_update_interval"] == params["actor_update_interval"] == 2
 
 

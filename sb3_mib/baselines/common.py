@@ -29,6 +29,7 @@ from typing import Any, ClassVar
 
 import torch as th
 from gymnasium import spaces
+from stable_baselines3.common.policies import BasePolicy
 from stable_baselines3.common.torch_layers import BaseFeaturesExtractor
 from stable_baselines3.common.type_aliases import Schedule
 
@@ -112,6 +113,7 @@ class ConcatSAC(SharedEncoderSAC):
     """
 
     engine_policy: ClassVar[type[SharedEncoderPolicy]] = ConcatPolicy
+    policy_aliases: ClassVar[dict[str, type[BasePolicy]]] = {"ConcatPolicy": ConcatPolicy}  # not SB3's: see _setup_model
     policy: ConcatPolicy  # type: ignore[assignment]
 
     def _setup_model(self) -> None:

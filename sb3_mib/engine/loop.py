@@ -28,6 +28,7 @@ from stable_baselines3.common.type_aliases import DictReplayBufferSamples, Maybe
 from sb3_mib import hardware
 from sb3_mib.engine import compiling
 from sb3_mib.engine.buffers import FrameStackReplayBuffer
+from sb3_mib.engine.names import load_kwargs
 from sb3_mib.nn.precision import autocast, check_precision
 
 __all__ = ["NonFiniteMetricError", "StepLoopSAC"]
@@ -73,8 +74,9 @@ class StepLoopSAC(SB3SAC):
         precision: str = "fp32",
         **kwargs: Any,
     ):
-        # The request, resolved for the device by _setup_model (written past the property: there is no device yet).
-        self.__dict__["requested_precision"] = self.__dict__["precision"] = check_precision(precision)
+        # The request, resolved for the device by _setup_model (written past the property: there is no device yet). No
+        # requested_precision yet: a file saved before "auto" has none, and its saved precision is then the request.
+        self.__dict__["precision"] = check_precision(precision)
         self.actor_update_interval = actor_update_interval
         self.initial_burst = initial_burst
         self.compile = compile
@@ -102,7 +104,11 @@ class StepLoopSAC(SB3SAC):
 
     @precision.setter
     def precision(self, value: str) -> None:
-        self.__dict__["requested_precision"] = check_precision(value)
+        if check_precision(value) == "bf16" and not self._engine_trains:
+            raise ValueError(
+                f"precision={value!r} runs the engine's own step, which does not train {self.policy_class.__name__}."
+            )
+        self.__dict__["requested_precision"] = value
         self._resolve_precision()
         self._compiled_update = None  # a compiled step runs in the precision it was traced in
 
@@ -144,6 +150,7 @@ class StepLoopSAC(SB3SAC):
         """SB3's ``load``; ``precision=`` is a new request for this machine (else the saved one is resolved anew)."""
         if "precision" in kwargs:
             kwargs["requested_precision"] = check_precision(kwargs["precision"])
+        kwargs = load_kwargs(cls, kwargs)  # a new name wins over the old name a file holds
         return super().load(path, env, device, custom_objects, print_system_info, force_reset, **kwargs)
 
     def _update(self, data: DictReplayBufferSamples, update_actor: bool, update_targets: bool) -> dict[str, th.Tensor]:

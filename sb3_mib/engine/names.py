@@ -1,5 +1,7 @@
 """Old names of the engine's arguments and attributes, kept working: an ``__init__`` declares its renamed keywords
-(:func:`accepts_old_names`), and the engine reads old attributes and renames those of models saved under old names."""
+(:func:`accepts_old_names`), each old name is a property of the class that reads and writes the new one
+(:func:`add_old_name_properties`), and a model saved or loaded under old names gets the new ones
+(:func:`rename_loaded_attributes`, :func:`load_kwargs`)."""
 
 from __future__ import annotations
 
@@ -7,7 +9,16 @@ import functools
 from collections.abc import Callable
 from typing import Any, TypeVar
 
-__all__ = ["OLD_OPTIMIZER_NAMES", "OLD_RATE_NAMES", "accepts_old_names", "old_names", "read_old_name"]
+__all__ = [
+    "OLD_OPTIMIZER_NAMES",
+    "OLD_RATE_NAMES",
+    "accepts_old_names",
+    "add_old_name_properties",
+    "load_kwargs",
+    "old_names",
+    "rename_loaded_attributes",
+    "with_representation_optimizer",
+]
 
 # What the representation optimizer was saved as before the engine gave it one name (MIB's; DB's and MuMMI's).
 OLD_OPTIMIZER_NAMES = ("mib_optimizer", "auxiliary_optimizer")
@@ -23,12 +34,49 @@ def old_names(cls: type) -> dict[str, str]:
     return names
 
 
-def read_old_name(model: Any, name: str) -> Any:
-    """``getattr(model, <the new name of name>)``, for a ``__getattr__``; AttributeError for a name that never was."""
-    new = old_names(type(model)).get(name)
-    if new is None:
-        raise AttributeError(f"{type(model).__name__!r} object has no attribute {name!r}")
-    return getattr(model, new)
+def _forwarding_property(old: str, new: str) -> property:
+    def get(self: Any) -> Any:
+        return getattr(self, new)
+
+    def set_(self: Any, value: Any) -> None:
+        setattr(self, new, value)
+
+    return property(get, set_, doc=f"The old name of ``{new}``.")
+
+
+def add_old_name_properties(cls: type) -> None:
+    """Make every old name of ``cls`` a property that reads and writes its new name (``db.kl_weight = 0.5`` sets
+    ``kl_coef``), where the class and its bases define nothing of that name."""
+    for old, new in old_names(cls).items():
+        if not any(old in klass.__dict__ for klass in cls.__mro__):
+            setattr(cls, old, _forwarding_property(old, new))
+
+
+def load_kwargs(cls: type, kwargs: dict[str, Any]) -> dict[str, Any]:
+    """``load``'s keyword arguments with each new name also given under its old names, so that it wins over the value
+    a file saved under an old name holds (SB3's ``load`` sets the file's attributes, then the keywords)."""
+    kwargs = dict(kwargs)
+    for old, new in old_names(cls).items():
+        if old in kwargs and new != "representation_optimizer":
+            kwargs.setdefault(new, kwargs[old])
+        if new in kwargs and new != "representation_optimizer":
+            kwargs[old] = kwargs[new]
+    return kwargs
+
+
+def with_representation_optimizer(params: dict[str, Any], optimizer: Any) -> dict[str, Any]:
+    """A file's saved states, its representation optimizer's under today's name: dropped when the model has none (Non-Loss
+    saved an Adam that never stepped; a loss switched off after construction saved the one it had), and the fresh
+    optimizer's own where the file has none (a loss switched on by ``load``)."""
+    params = dict(params)
+    for old_name in OLD_OPTIMIZER_NAMES:
+        if old_name in params:
+            params["representation_optimizer"] = params.pop(old_name)
+    if optimizer is None:
+        params.pop("representation_optimizer", None)
+    elif "representation_optimizer" not in params:
+        params["representation_optimizer"] = optimizer.state_dict()
+    return params
 
 
 def rename_loaded_attributes(model: Any) -> None:

@@ -27,6 +27,7 @@ from typing import Any
 import torch as th
 from gymnasium import spaces
 from stable_baselines3.common.distributions import sum_independent_dims
+from stable_baselines3.common.policies import BasePolicy
 from stable_baselines3.common.torch_layers import BaseFeaturesExtractor
 from stable_baselines3.common.type_aliases import PyTorchObs, Schedule
 from stable_baselines3.sac.policies import Actor, SACPolicy
@@ -38,6 +39,12 @@ from sb3_mib.nn.encoders import sac_ae_weight_init, tied_conv_copy
 __all__ = ["ACTOR_ENCODERS", "SACAEActor", "SharedEncoderPolicy"]
 
 ACTOR_ENCODERS = ("shared", "sac_ae")
+
+
+def engine_policy_aliases(aliases: dict[str, type[BasePolicy]], engine_policy: type) -> dict[str, type[BasePolicy]]:
+    """An algorithm's policy aliases: its base's, less the engine policies it does not train, plus its own."""
+    kept = {name: p for name, p in aliases.items() if not issubclass(p, SharedEncoderPolicy) or issubclass(p, engine_policy)}
+    return {**kept, engine_policy.__name__: engine_policy}
 
 
 class SACAEActor(Actor):

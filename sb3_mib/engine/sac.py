@@ -44,13 +44,13 @@ from stable_baselines3.sac.policies import SACPolicy
 from sb3_mib import hardware
 from sb3_mib.engine.loop import StepLoopSAC
 from sb3_mib.engine.names import (
-    OLD_OPTIMIZER_NAMES,
     OLD_RATE_NAMES,
     accepts_old_names,
-    read_old_name,
+    add_old_name_properties,
     rename_loaded_attributes,
+    with_representation_optimizer,
 )
-from sb3_mib.engine.policies import SharedEncoderPolicy
+from sb3_mib.engine.policies import SharedEncoderPolicy, engine_policy_aliases
 from sb3_mib.engine.step import StepBatch
 from sb3_mib.nn.augment import random_shift
 from sb3_mib.nn.precision import compute_dtype
@@ -239,7 +239,8 @@ class SharedEncoderSAC(StepLoopSAC):
         super().__init_subclass__(**kwargs)
         # A method names its policy once: as engine_policy, which is also its alias ("MIBPolicy", "DBPolicy", ...).
         if "engine_policy" in cls.__dict__ and "policy_aliases" not in cls.__dict__:
-            cls.policy_aliases = {**cls.policy_aliases, cls.engine_policy.__name__: cls.engine_policy}
+            cls.policy_aliases = engine_policy_aliases(cls.policy_aliases, cls.engine_policy)
+        add_old_name_properties(cls)  # model.mib_learning_rate, db.kl_weight, ...
 
     @property
     def _engine_trains(self) -> bool:
@@ -247,9 +248,6 @@ class SharedEncoderSAC(StepLoopSAC):
         return issubclass(self.policy_class, self.engine_policy)
 
     # Set-up, and what a method adds to it.
-
-    def __getattr__(self, name: str) -> Any:
-        return read_old_name(self, name)  # only for names not found otherwise: ``model.mib_optimizer``, ...
 
     def _setup_model(self) -> None:
         rename_loaded_attributes(self)  # a model saved under the old names
@@ -311,7 +309,8 @@ class SharedEncoderSAC(StepLoopSAC):
     # One gradient step.
 
     def _representation_loss(self, step: StepBatch, metrics: dict[str, th.Tensor]) -> th.Tensor | None:
-        """The method's representation loss on one minibatch, minimised by ``representation_optimizer``; None: none.
+        """The method's representation loss on one minibatch, minimised by ``representation_optimizer`` (called only when
+        there is one; None: none).
 
         :param step: every view of the step (:class:`~sb3_mib.engine.step.StepBatch`): the observations, their shifted
             copies and the online features of them (with gradient), the next observations' copies and their target
@@ -490,10 +489,8 @@ class SharedEncoderSAC(StepLoopSAC):
             params = dict(load_path_or_dict)
         else:
             _, params, _ = load_from_zip_file(load_path_or_dict, device=device, load_data=False)
-        for old_name in OLD_OPTIMIZER_NAMES:
-            if old_name in params:
-                params["representation_optimizer"] = params.pop(old_name)
-        if self.representation_optimizer is None:
-            # Non-Loss saved an Adam that never stepped; a model whose loss was switched off saved the one it had.
-            params.pop("representation_optimizer", None)
+        params = with_representation_optimizer(params, self.representation_optimizer)
         super().set_parameters(params, exact_match=exact_match, device=device)
+
+
+add_old_name_properties(SharedEncoderSAC)  # the engine's own: the representation's rate and optimizer

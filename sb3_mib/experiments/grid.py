@@ -194,8 +194,9 @@ def _make_env(spec: RunSpec) -> Any:
     import gymnasium as gym
     from stable_baselines3.common.monitor import Monitor
 
-    import sb3_mib  # noqa: F401  (registers the sb3_mib/ ids in a fresh Ray worker)
+    from sb3_mib.envs import register_envs
 
+    register_envs()  # a fresh Ray worker may not have them
     return Monitor(gym.make(spec.task, **spec.env_kwargs))
 
 

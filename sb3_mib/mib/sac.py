@@ -87,6 +87,8 @@ class SAC(SharedEncoderSAC):
 
     @mib_loss.setter
     def mib_loss(self, value: bool) -> None:
+        if self.__dict__.get("mib_loss") is bool(value):
+            return  # unchanged: the optimizer keeps its moments
         self.__dict__["mib_loss"] = bool(value)
         if self.__dict__.get("policy") is not None and self._engine_trains:
             self._rebuild_representation_optimizer()
@@ -114,7 +116,7 @@ class SAC(SharedEncoderSAC):
         mean, std = policy.encoder.bottleneck(step.first_features)
         z = mean + std * th.randn_like(std)  # reparameterisation trick
         with th.no_grad():
-            next_mean, next_std = policy.target_encoder.bottleneck(step.next_target_features)
+            next_mean, next_std = policy.target_encoder.bottleneck(step.next_target_features[: step.batch_size])
             keys = policy.projection_head_target(next_mean + next_std * th.randn_like(next_std))
         queries = policy.projection_head(policy.prediction_head(th.cat([z, step.actions], dim=1)))
         scores = losses.bilinear_scores(queries, keys, policy.score_weight)
