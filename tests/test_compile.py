@@ -12,7 +12,7 @@ import contextlib
 import numpy as np
 import pytest
 import torch as th
-from conftest import TinyMultimodalEnv, registered, tiny_policy_kwargs
+from conftest import NoisyImageEnv, TinyMultimodalEnv, registered, tiny_policy_kwargs
 from stable_baselines3.common.logger import configure
 
 from sb3_mib import SAC
@@ -36,7 +36,7 @@ def build(name: str, compile: bool | dict, **overrides) -> SAC:
     """A contender on the tiny env whose buffer holds LEARNING_STARTS random steps, not yet trained."""
     model = make(
         name,
-        TinyMultimodalEnv(),
+        overrides.pop("env", None) or TinyMultimodalEnv(),
         policy_kwargs={**tiny_policy_kwargs(name), **overrides.pop("policy_kwargs", {})},
         learning_rate=schedule,
         learning_starts=LEARNING_STARTS,
@@ -99,14 +99,25 @@ def assert_same_training(name: str, compile: bool | dict, **overrides) -> None:
         assert logged_compiled[key] == pytest.approx(logged_eager[key], rel=1e-3, abs=1e-5), key
 
 
-@pytest.mark.parametrize("storage", ["host", "device"])  # "device": the draw and gather inside the graph (the GPU's)
-def test_inductor_step_matches_eager_for_mib(storage):
-    assert_same_training("mib", {"fullgraph": True}, replay_buffer_kwargs={"storage": storage})
+def test_inductor_step_matches_eager_for_mib():
+    assert_same_training("mib", {"fullgraph": True})
+
+
+def test_the_draw_inside_the_graph_compiles_with_eager_numbers():
+    """The device buffer's draw and gather inside the step's graph (the GPU's path), captured by Dynamo and AOTAutograd;
+    inductor's code for it runs in tests/test_cuda.py, which benchmarks/gpu_check.py runs on a GPU (inductor's CPU
+    code generation would cost this suite three more minutes on two cores)."""
+    assert_same_training("mib", AOT_EAGER, replay_buffer_kwargs={"storage": "device"})
+
+
+# CURL on noise frames: on the tiny env's one-pixel dots its two views often give constant image codes, whose
+# LayerNorm then magnifies rounding far beyond the tolerance (eager against eager on other kernels would differ too).
+FRAMES = {"curl_sac": NoisyImageEnv}
 
 
 @pytest.mark.parametrize("name", [*registered("mib")[1:], *registered("baselines")])
 def test_each_contender_compiles_to_one_graph_with_eager_numbers(name):
-    assert_same_training(name, AOT_EAGER)
+    assert_same_training(name, AOT_EAGER, env=FRAMES.get(name, TinyMultimodalEnv)())
 
 
 @pytest.mark.parametrize("name", ["mib", "drq_sac"])

@@ -12,6 +12,7 @@ from conftest import TinyMultimodalEnv
 
 from sb3_mib.baselines import MuMMIPolicy, MuMMISAC, PoEExtractor
 from sb3_mib.baselines.mummi_sac import gaussian_kl, mse_scores, normalized_mse_scores
+from sb3_mib.engine.step import StepBatch
 from sb3_mib.nn import losses
 
 BATCH = 32
@@ -51,10 +52,14 @@ def batch_inputs(model: MuMMISAC, batch_size: int = BATCH) -> tuple[dict, th.Ten
 
 
 def mummi_loss(model: MuMMISAC, features: th.Tensor, actions: th.Tensor, next_inputs: dict, metrics: dict) -> th.Tensor:
-    """The algorithm's own MuMMI loss (its ``_representation_loss`` hook), given what train() gives it."""
+    """The algorithm's own MuMMI loss (its ``_representation_loss`` hook) on a step bundle of these views, as train()
+    builds it (the loss reads the first features, the actions and the next inputs)."""
     with th.no_grad():
         next_target_features = model.policy.target_encoder(next_inputs)
-    return model._representation_loss(features, actions, next_inputs, next_target_features, metrics)
+    batch = actions.shape[0]
+    rewards = dones = th.zeros(batch, 1)
+    step = StepBatch({}, {}, features, next_inputs, next_target_features, actions, rewards, dones)
+    return model._representation_loss(step, metrics)
 
 
 def test_the_joint_state_is_a_posterior_over_the_product_of_experts():

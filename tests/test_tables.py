@@ -19,7 +19,7 @@ ROOT = Path(__file__).resolve().parents[1]
 COMMITTED = ROOT / "benchmarks" / "results" / "learning_cpu-small"
 # What produced the committed folder (its table.md says so).
 COMMAND = ["benchmarks/learning.py", "--profile", "cpu-small", "--ray-local", "2"]
-MACHINE = "2 CPU cores (x86_64), no GPU"
+MACHINE = "2 CPU cores (Intel(R) Xeon(R) Processor @ 2.00GHz (AVX-512 without bf16)), no GPU"  # the committed report's
 GRID_REPORTS = ["table.md", "summary.json", "robustness.md", "robustness.json", "ablation.md", "ablation.json"]
 EVALUATION = Path(__file__).resolve().parent / "data" / "evaluation"
 ENV_ID = "sb3_mib/HurdleWalkerWalk-v0"
