@@ -30,7 +30,8 @@ Profiles (budgets in ENVIRONMENT steps, agent steps x action repeat, the paper's
     otherwise): on 2 CPU cores one run is 1 to 3 days of updates.
 ``cpu-small``
     MIB, Vanilla SAC and CURL on Hurdle Walker Walk with 2 seeds (sized for MIB and Vanilla SAC to finish in under
-    60 minutes on 2 CPU cores, two runs at a time; a run took 30 to 70 minutes on the CPUs measured):
+    60 minutes on 2 CPU cores, two runs at a time; a CURL run took 66 minutes on a 2-core Xeon Skylake with other
+    work sharing the machine part of the time):
     16K environment steps (8K agent steps; the paper uses 500K), evaluation every 4K steps over 10 episodes,
     48x48 images with fast rendering (no shadows, reflections or multisampling), batch 64, every hidden layer
     256 units (the 1024-unit actor, critic, fusion and projection MLPs and the 512-unit proprio encoder), 500

@@ -105,19 +105,16 @@ def test_inductor_step_matches_eager_for_mib():
 
 def test_the_draw_inside_the_graph_compiles_with_eager_numbers():
     """The device buffer's draw and gather inside the step's graph (the GPU's path), captured by Dynamo and AOTAutograd;
-    inductor's code for it runs in tests/test_cuda.py, which benchmarks/gpu_check.py runs on a GPU (inductor's CPU
-    code generation would cost this suite three more minutes on two cores)."""
+    inductor's code for it is checked by tests/test_cuda.py, which benchmarks/gpu_check.py runs on a GPU when one is lent
+    (none has been yet). Inductor's CPU code for it cost this suite 187 s on a 2-core Xeon Skylake, cold."""
     assert_same_training("mib", AOT_EAGER, replay_buffer_kwargs={"storage": "device"})
-
-
-# CURL on noise frames: on the tiny env's one-pixel dots its two views often give constant image codes, whose
-# LayerNorm then magnifies rounding far beyond the tolerance (eager against eager on other kernels would differ too).
-FRAMES = {"curl_sac": NoisyImageEnv}
 
 
 @pytest.mark.parametrize("name", [*registered("mib")[1:], *registered("baselines")])
 def test_each_contender_compiles_to_one_graph_with_eager_numbers(name):
-    assert_same_training(name, AOT_EAGER, env=FRAMES.get(name, TinyMultimodalEnv)())
+    # Noise frames, so that every encoder weight learns: on the tiny env's one-pixel dots CURL's two views often give
+    # constant image codes, whose LayerNorm magnifies rounding beyond any tolerance.
+    assert_same_training(name, AOT_EAGER, env=NoisyImageEnv())
 
 
 @pytest.mark.parametrize("name", ["mib", "drq_sac"])

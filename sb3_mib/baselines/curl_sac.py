@@ -24,10 +24,8 @@ MuMMI's here; CURL's ``encoder_lr`` is 1e-3); the EMA of the target encoder is t
 from __future__ import annotations
 
 from collections.abc import Iterator
-from typing import Any
 
 import torch as th
-from gymnasium import spaces
 from stable_baselines3.common.type_aliases import Schedule
 from torch import nn
 
@@ -37,16 +35,8 @@ from sb3_mib.nn import losses
 
 
 class CURLPolicy(ConcatPolicy):
-    """:class:`~sb3_mib.baselines.common.ConcatPolicy` plus CURL's bilinear weight W over the image codes.
-
-    :param observation_space: as :class:`~sb3_mib.baselines.common.ConcatPolicy`
-    :param action_space: as :class:`~sb3_mib.baselines.common.ConcatPolicy`
-    :param lr_schedule: as :class:`~sb3_mib.baselines.common.ConcatPolicy`
-    :param kwargs: :class:`~sb3_mib.baselines.common.ConcatPolicy`'s other arguments
-    """
-
-    def __init__(self, observation_space: spaces.Space, action_space: spaces.Box, lr_schedule: Schedule, **kwargs: Any):
-        super().__init__(observation_space, action_space, lr_schedule, **kwargs)
+    """:class:`~sb3_mib.baselines.common.ConcatPolicy` (and its arguments) plus CURL's bilinear weight W over the image
+    codes."""
 
     def _build(self, lr_schedule: Schedule) -> None:
         super()._build(lr_schedule)

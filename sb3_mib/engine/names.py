@@ -34,7 +34,7 @@ def old_names(cls: type) -> dict[str, str]:
     return names
 
 
-def _forwarding_property(old: str, new: str) -> property:
+def _forwarding_property(new: str) -> property:
     def get(self: Any) -> Any:
         return getattr(self, new)
 
@@ -49,7 +49,7 @@ def add_old_name_properties(cls: type) -> None:
     ``kl_coef``), where the class and its bases define nothing of that name."""
     for old, new in old_names(cls).items():
         if not any(old in klass.__dict__ for klass in cls.__mro__):
-            setattr(cls, old, _forwarding_property(old, new))
+            setattr(cls, old, _forwarding_property(new))
 
 
 def load_kwargs(cls: type, kwargs: dict[str, Any]) -> dict[str, Any]:
