@@ -32,6 +32,7 @@ if TYPE_CHECKING:
 
 FOUR_SENSOR_IMAGES = ("image", "depth")
 FOUR_SENSOR_VECTORS = ("proprio", "touch")
+TRANSFORMER_FUSION = {"policy_kwargs": {"features_extractor_kwargs": {"fusion": "transformer"}}}
 
 
 def _merge(base: dict[str, Any], overrides: Mapping[str, Any]) -> dict[str, Any]:
@@ -169,7 +170,21 @@ METHODS: dict[str, Method] = {
         env_kwargs={"sensors": (*FOUR_SENSOR_IMAGES, *FOUR_SENSOR_VECTORS)},
         policy_kwargs={"image_keys": FOUR_SENSOR_IMAGES, "vector_keys": FOUR_SENSOR_VECTORS},
     ),
+    # The paper's other future work (issue 26): the sensors' tokens mixed by a transformer (sb3_mib.nn.fusion).
+    "mib_transformer": _MIB.variant("MIB (transformer)", **TRANSFORMER_FUSION),
+    "mib_four_sensors_transformer": _MIB.variant(
+        "MIB (4 sensors, transformer)",
+        env_kwargs={"sensors": (*FOUR_SENSOR_IMAGES, *FOUR_SENSOR_VECTORS)},
+        policy_kwargs={
+            "image_keys": FOUR_SENSOR_IMAGES,
+            "vector_keys": FOUR_SENSOR_VECTORS,
+            "features_extractor_kwargs": {"fusion": "transformer"},
+        },
+    ),
     "vanilla_sac": _VANILLA,
+    # LocoTransformer (Yang et al., ICLR 2022) on the SAC-AE engine: Vanilla SAC with the transformer fusion, no
+    # auxiliary loss, so that MIB (transformer) against it separates the bottleneck from the fusion.
+    "locotransformer_sac": _VANILLA.variant("LocoTransformer (SAC)", **TRANSFORMER_FUSION),
     # The other reading of the paper's Vanilla SAC: the same, with MIB's random shift (see vanilla_sac.py).
     "vanilla_sac_shift": _VANILLA.variant("Vanilla SAC (shift)", image_pad=4),
     "drq_sac": Method(

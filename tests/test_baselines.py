@@ -426,7 +426,7 @@ def test_mib_and_its_ablations_by_name_train_save_and_load(name, tmp_path):
     # The switch that makes the ablation survives the round trip.
     assert (loaded.kl_coef, loaded.mib_loss) == (model.kl_coef, model.mib_loss)
     assert loaded.policy.encoder.encoders.keys() == model.policy.encoder.encoders.keys()
-    assert {"mib": 2, "mib_non_kl": 2, "mib_non_loss": 2}.get(name, 1) == len(loaded.policy.encoder.encoders)
+    assert {"mib_non_img": 1, "mib_non_prop": 1}.get(name, 2) == len(loaded.policy.encoder.encoders)
     for a, b in zip(model.policy.state_dict().values(), loaded.policy.state_dict().values(), strict=True):
         assert th.equal(a, b)
     obs = {key: value.cpu().numpy() for key, value in model.replay_buffer.sample(8).observations.items()}

@@ -261,21 +261,27 @@ def test_quickstart_pipeline_at_a_tiny_scale(tmp_path: Path, capsys: pytest.Capt
     assert f"random policy: mean return {expected:.1f} over 1 episodes" in out
 
 
-def test_zoo_trains_mib_on_four_sensors(tmp_path: Path):
-    """``--env-kwargs sensors:...`` gives the task its four sensors, and the policy's keys name them (issue 19)."""
+def test_zoo_trains_mib_on_four_sensors_with_the_transformer_fusion(tmp_path: Path):
+    """``--env-kwargs sensors:...`` gives the task its four sensors and the policy's keys name them (issue 19); the
+    transformer fusion and a history of the vector sensors come through rl-zoo3's options too (issue 26)."""
     import sb3_mib
 
     logs = tmp_path / "logs"
-    four_sensor_policy = TINY_POLICY[:-1] + ", image_keys=('image', 'depth'), vector_keys=('proprio', 'touch'))"
+    four_sensor_policy = (
+        TINY_POLICY[:-2] + ", fusion='transformer', token_dim=16), image_keys=('image', 'depth'), "
+        "vector_keys=('proprio', 'touch'))"
+    )
     args = [
         "--algo", "mib_sac", "--env", ENV_ID, "-n", "70", "--seed", "0", "-f", str(logs), "--eval-freq", "35",
         "--eval-episodes", "1", "--num-threads", "1",
-        "--env-kwargs", *ENV_KWARGS, "sensors:('image', 'proprio', 'touch', 'depth')",
+        "--env-kwargs", *ENV_KWARGS, "sensors:('image', 'proprio', 'touch', 'depth')", "vector_history:2",
         "-params", *TINY_PARAMS, f"policy_kwargs:{four_sensor_policy}", "initial_burst:False",
     ]  # fmt: skip
     result = run_python("-c", HOOKED, "rl_zoo3.train", *args)
     assert result.returncode == 0, result.stderr[-3000:]
     model = sb3_mib.SAC.load(logs / "mib_sac" / f"{ENV_DIR}_1" / f"{ENV_DIR}.zip", buffer_size=1)
     assert set(model.observation_space.spaces) == {"image", "depth", "proprio", "touch"}
+    assert model.observation_space["touch"].shape == (2, 2)  # two steps of the walker's two feet
     assert set(model.policy.encoder.encoders) == {"image", "depth", "proprio", "touch"}
+    assert model.policy.encoder.mixer is not None and model.policy.encoder.mixer.num_tokens == 16 + 16 + 2 + 2
     assert model._n_updates == 70 - 50

@@ -36,6 +36,7 @@ from stable_baselines3.common.type_aliases import Schedule
 from sb3_mib.engine.policies import SharedEncoderPolicy
 from sb3_mib.engine.sac import SharedEncoderSAC
 from sb3_mib.nn.encoders import modality_encoders, sac_ae_weight_init
+from sb3_mib.nn.fusion import TransformerFusion, check_fusion
 
 
 class ConcatExtractor(BaseFeaturesExtractor):
@@ -46,6 +47,13 @@ class ConcatExtractor(BaseFeaturesExtractor):
     :param vector_keys: keys of 1-D vectors, each encoded by a :class:`~sb3_mib.nn.encoders.VectorEncoder`
     :param encoder_feature_dim: size of each per-modality code (50); ``features_dim`` is this times the number of keys
     :param vector_hidden_dim: hidden width of the vector encoders (512)
+    :param fusion: ``"mlp"`` (the paper's baselines: the codes concatenated, nothing mixes them) or ``"transformer"``
+        (LocoTransformer's: every sensor's tokens mixed by :class:`~sb3_mib.nn.fusion.TransformerFusion`, and
+        its per-sensor pooled tokens concatenated; ``features_dim`` is then ``token_dim`` times the number of keys)
+    :param token_dim: the transformer's token width (64); with ``"mlp"`` unused
+    :param fusion_layers: the transformer's layers (2)
+    :param fusion_heads: its attention heads (4)
+    :param token_grid: image cells per side (4: 16 tokens per image)
     """
 
     def __init__(
@@ -55,16 +63,33 @@ class ConcatExtractor(BaseFeaturesExtractor):
         vector_keys: Sequence[str] = ("proprio",),
         encoder_feature_dim: int = 50,
         vector_hidden_dim: int = 512,
+        fusion: str = "mlp",
+        token_dim: int = 64,
+        fusion_layers: int = 2,
+        fusion_heads: int = 4,
+        token_grid: int = 4,
     ):
-        encoders = modality_encoders(observation_space, image_keys, vector_keys, encoder_feature_dim, vector_hidden_dim)
-        super().__init__(observation_space, encoder_feature_dim * len(encoders))
+        tokens = check_fusion(fusion) == "transformer"
+        encoders = modality_encoders(
+            observation_space, image_keys, vector_keys, token_dim if tokens else encoder_feature_dim, vector_hidden_dim, tokens
+        )
+        super().__init__(observation_space, (token_dim if tokens else encoder_feature_dim) * len(encoders))
+        self.fusion_kind = fusion
         self.image_keys, self.vector_keys = tuple(image_keys), tuple(vector_keys)
         self.encoders = encoders
+        self.mixer: TransformerFusion | None = None
+        if tokens:
+            layers = {"num_layers": fusion_layers, "num_heads": fusion_heads, "grid": token_grid}
+            self.mixer = TransformerFusion.over(encoders, observation_space, token_dim, **layers)
         self.apply(sac_ae_weight_init)
 
     def forward(self, observations: dict[str, th.Tensor]) -> th.Tensor:  # type: ignore[override]
-        """The concatenated codes ``[c_t^i, c_t^p]`` in the order image keys, then vector keys."""
-        return th.cat([encoder(observations[key]) for key, encoder in self.encoders.items()], dim=1)
+        """The concatenated codes ``[c_t^i, c_t^p]`` in the order image keys, then vector keys (or, with the
+        transformer fusion, the concatenated per-sensor pooled tokens)."""
+        codes = {key: encoder(observations[key]) for key, encoder in self.encoders.items()}
+        if self.mixer is not None:
+            return self.mixer(codes)
+        return th.cat(list(codes.values()), dim=1)
 
 
 class ConcatPolicy(SharedEncoderPolicy):

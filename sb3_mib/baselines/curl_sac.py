@@ -42,6 +42,11 @@ class CURLPolicy(ConcatPolicy):
         super()._build(lr_schedule)
         if not self.encoder.image_keys:
             raise ValueError("CURL contrasts two views of the images: image_keys=() leaves it nothing to contrast.")
+        if self.encoder.mixer is not None:
+            raise ValueError(
+                "CURL contrasts each image's own code; fusion='transformer' mixes the sensors before any code exists. "
+                "Use fusion='mlp' (CURL's), or 'locotransformer_sac' / MIB for the transformer fusion."
+            )
         # The extractor concatenates equal-sized codes, image keys first.
         code_dim = self.encoder.features_dim // len(self.encoder.encoders)
         self.image_code_dim = code_dim * len(self.encoder.image_keys)

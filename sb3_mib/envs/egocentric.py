@@ -45,6 +45,7 @@ import numpy as np  # noqa: E402
 from dm_control.mujoco import engine  # noqa: E402
 from shimmy.dm_control_compatibility import DmControlCompatibilityV0  # noqa: E402
 
+from sb3_mib.envs.history import VectorHistory  # noqa: E402
 from sb3_mib.envs.perturbations import ProprioNoise, background_mask  # noqa: E402
 from sb3_mib.envs.sensors import (  # noqa: E402
     DEFAULT_SENSORS,
@@ -418,6 +419,7 @@ def make_env(
     render_mode: str | None = None,
     sensors: Sequence[str] = DEFAULT_SENSORS,
     noise_keys: Sequence[str] | None = None,
+    vector_history: int = 1,
 ) -> gym.Env:
     """Build one task (the entry point of the registered ids; these are the ``gym.make`` options).
 
@@ -441,13 +443,18 @@ def make_env(
         replaces colour pixels only, so without ``"image"`` it changes nothing.
     :param noise_keys: the vector sensors that get the white noise; None: every vector sensor of ``sensors``
         (``proprio`` and ``touch``), so that the robustness tests' white-noise condition covers touch too.
-    :return: the env (wrapped in ``ProprioNoise`` when ``proprio_noise_std > 0``).
+    :param vector_history: readings of each vector sensor in its observation (1: the paper's, ``(d,)``); T > 1 gives
+        ``(T, d)``, oldest first (a :class:`~sb3_mib.envs.history.VectorHistory` wrapper), one token per step for
+        the transformer fusion.
+    :return: the env (wrapped in ``ProprioNoise`` when ``proprio_noise_std > 0``, then in ``VectorHistory`` when
+        ``vector_history > 1``).
     """
     if task not in TASKS:
         raise ValueError(f"unknown task {task!r}; choose one of {sorted(TASKS)} (or gym.make one of the sb3_mib/... ids)")
     spec = TASKS[task]
     image_size = _check_int("image_size", image_size, MIN_IMAGE_SIZE, "the paper uses 84")
     frame_stack = _check_int("frame_stack", frame_stack, 1, "the paper uses 3")
+    vector_history = _check_int("vector_history", vector_history, 1, "1 (no history) is the paper's")
     if action_repeat is None:
         action_repeat = spec.action_repeat
     action_repeat = _check_int("action_repeat", action_repeat, 1, f"the paper uses {spec.action_repeat} for this task")
@@ -491,4 +498,6 @@ def make_env(
     )
     if proprio_noise_std > 0:
         env = ProprioNoise(env, proprio_noise_std, seed=proprio_noise_seed, keys=tuple(noise_keys))
+    if vector_history > 1:
+        env = VectorHistory(env, vector_history, keys=vector_sensors)
     return env

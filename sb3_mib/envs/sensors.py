@@ -5,8 +5,8 @@ key         space                        what it is
 ==========  ===========================  ===============================================================================
 ``image``   uint8 (3 k, H, W)            the egocentric camera's colour frames, k = ``frame_stack``, oldest first
 ``depth``   uint8 (k, H, W)              the same camera's depth, from the same render pass, stacked like ``image``
-``proprio`` float32 (d,)                 the paper's proprioception (``TaskSpec.proprio``), not stacked
-``touch``   float32 (n_feet,)            ``log1p`` of each foot's contact force in newtons, not stacked
+``proprio`` float32 (d,)                 the paper's proprioception (``TaskSpec.proprio``); ``vector_history=T``: (T, d)
+``touch``   float32 (n_feet,)            ``log1p`` of each foot's contact force in newtons; stacked like ``proprio``
 ==========  ===========================  ===============================================================================
 
 Touch: MuJoCo's touch sensor on each foot (walker 2, cheetah 2, Ant 4), which sums the normal forces (N) of the

@@ -7,6 +7,11 @@
 
 :class:`MIBExtractor` holds all four: ``forward`` returns ``j_t``, ``bottleneck`` the mean and standard deviation of
 ``d_psi``. It takes any number of image and vector keys, so a third sensor (touch, depth) needs no new code.
+
+``fusion="transformer"`` (issue 26, the paper's future work) replaces the concatenation of the codes by tokens of
+every sensor mixed by :class:`~sb3_mib.nn.fusion.TransformerFusion` (image cells from each conv trunk's last maps,
+a token per vector sensor or per step of its history); the per-sensor pooled tokens go through the same fusion MLP
+to ``j_t``, so the bottleneck and MIB's loss are unchanged.
 """
 
 from __future__ import annotations
@@ -20,6 +25,7 @@ from torch import nn
 from torch.nn import functional as F
 
 from sb3_mib.nn.encoders import modality_encoders, sac_ae_weight_init
+from sb3_mib.nn.fusion import TransformerFusion, check_fusion
 
 __all__ = ["MIBExtractor"]
 
@@ -40,6 +46,12 @@ class MIBExtractor(BaseFeaturesExtractor):
     :param encoder_feature_dim: size of each per-modality code ``c_t`` (50)
     :param vector_hidden_dim: hidden width of the vector encoders (512)
     :param fusion_hidden_dim: hidden width of the fusion MLP and the stochastic encoder (1024)
+    :param fusion: ``"mlp"`` (the paper's: the codes concatenated into the fusion MLP) or ``"transformer"`` (their
+        tokens mixed by :class:`~sb3_mib.nn.fusion.TransformerFusion` before the fusion MLP)
+    :param token_dim: the transformer's token width (64); with ``"mlp"`` unused
+    :param fusion_layers: the transformer's layers (2)
+    :param fusion_heads: its attention heads (4)
+    :param token_grid: image cells per side (4: 16 tokens per image)
     """
 
     def __init__(
@@ -52,12 +64,26 @@ class MIBExtractor(BaseFeaturesExtractor):
         encoder_feature_dim: int = 50,
         vector_hidden_dim: int = 512,
         fusion_hidden_dim: int = 1024,
+        fusion: str = "mlp",
+        token_dim: int = 64,
+        fusion_layers: int = 2,
+        fusion_heads: int = 4,
+        token_grid: int = 4,
     ):
         super().__init__(observation_space, features_dim)
-        self.encoders = modality_encoders(observation_space, image_keys, vector_keys, encoder_feature_dim, vector_hidden_dim)
+        self.fusion_kind = check_fusion(fusion)
+        tokens = fusion == "transformer"
+        self.encoders = modality_encoders(
+            observation_space, image_keys, vector_keys, token_dim if tokens else encoder_feature_dim, vector_hidden_dim, tokens
+        )
         self.image_keys, self.vector_keys = tuple(image_keys), tuple(vector_keys)
         self.latent_dim = latent_dim
+        self.mixer: TransformerFusion | None = None
         joint_input_dim = encoder_feature_dim * len(self.encoders)
+        if tokens:
+            layers = {"num_layers": fusion_layers, "num_heads": fusion_heads, "grid": token_grid}
+            self.mixer = TransformerFusion.over(self.encoders, observation_space, token_dim, **layers)
+            joint_input_dim = self.mixer.output_dim
         self.fusion = nn.Sequential(
             nn.Linear(joint_input_dim, fusion_hidden_dim), nn.ReLU(), nn.Linear(fusion_hidden_dim, features_dim)
         )
@@ -69,8 +95,10 @@ class MIBExtractor(BaseFeaturesExtractor):
 
     def forward(self, observations: dict[str, th.Tensor]) -> th.Tensor:  # type: ignore[override]
         """The joint representation ``j_t = f(c_t^i, c_t^p)``."""
-        codes = [encoder(observations[key]) for key, encoder in self.encoders.items()]
-        return self.fusion(th.cat(codes, dim=1))
+        codes = {key: encoder(observations[key]) for key, encoder in self.encoders.items()}
+        if self.mixer is not None:
+            return self.fusion(self.mixer(codes))
+        return self.fusion(th.cat(list(codes.values()), dim=1))
 
     def bottleneck(self, joint: th.Tensor) -> tuple[th.Tensor, th.Tensor]:
         """Mean and standard deviation of ``d_psi(z_t | c_t^i, c_t^p)`` given ``j_t``.

@@ -85,12 +85,15 @@ class ConvEncoder(nn.Module):
     """SAC-AE's image encoder: 4 conv layers (32 filters, 3x3, stride 2 then 1), Linear, LayerNorm, tanh.
 
     :param observation_space: a channel-first image space ``(C, H, W)``
-    :param feature_dim: size of ``c_t^i`` (50 in the paper)
+    :param feature_dim: size of ``c_t^i`` (50 in the paper); None: no head, ``forward`` returns the conv maps
+        ``[B, C, H, W]`` (the transformer fusion's cells, :class:`~sb3_mib.nn.fusion.TransformerFusion`)
     :param num_layers: number of conv layers (4 in the paper)
     :param num_filters: filters per conv layer (32 in the paper)
     """
 
-    def __init__(self, observation_space: spaces.Box, feature_dim: int = 50, num_layers: int = 4, num_filters: int = 32):
+    def __init__(
+        self, observation_space: spaces.Box, feature_dim: int | None = 50, num_layers: int = 4, num_filters: int = 32
+    ):
         super().__init__()
         n_channels = observation_space.shape[0]
         # In-place ReLUs: a convolution's backward needs its input, not its output, so no activation is copied.
@@ -101,7 +104,9 @@ class ConvEncoder(nn.Module):
         with th.no_grad():
             self.maps_shape = tuple(self.convs(th.zeros(1, *observation_space.shape)).shape[1:])
         n_flatten = int(np.prod(self.maps_shape))
-        self.head = nn.Sequential(nn.Linear(n_flatten, feature_dim), Float32LayerNorm(feature_dim), nn.Tanh())
+        self.head: nn.Sequential | None = None
+        if feature_dim is not None:
+            self.head = nn.Sequential(nn.Linear(n_flatten, feature_dim), Float32LayerNorm(feature_dim), nn.Tanh())
         self.convs.to(memory_format=hardware.image_memory_format())  # type: ignore[call-overload]
         # True in the actor's copy of SAC-AE's routing: the convs are the critic's, and no actor gradient reaches them.
         self.detach_convs = False
@@ -111,6 +116,8 @@ class ConvEncoder(nn.Module):
         image = image.contiguous(memory_format=hardware.image_memory_format())
         with th.no_grad() if self.detach_convs else contextlib.nullcontext():
             maps = self._trunk(image)
+        if self.head is None:
+            return maps
         _, norm, tanh = self.head
         return tanh(norm(self._flat_linear(maps)))
 
@@ -127,6 +134,7 @@ class ConvEncoder(nn.Module):
         """The head's Linear on the flattened maps. fp32: SAC-AE's flatten (C, H, W), a copy of channels-last maps.
         bf16: the maps read in their memory order (H, W, C), no copy, and the weight's columns permuted to match
         (a tenth of the maps' size): the same function."""
+        assert self.head is not None
         linear = self.head[0]
         assert isinstance(linear, nn.Linear)
         if maps.dtype == th.float32:
@@ -157,10 +165,24 @@ def tied_conv_copy(extractor: ExtractorT) -> ExtractorT:
 
 
 class VectorEncoder(nn.Sequential):
-    """Proprioception encoder e_p: Linear(d, 512) -> ReLU -> Linear(512, 50) (paper Appendix A)."""
+    """Proprioception encoder e_p: Linear(d, 512) -> ReLU -> Linear(512, 50) (paper Appendix A).
+
+    A history ``[B, T, d]`` (a vector sensor's frame stack) is read flattened, as one ``T d`` vector.
+    """
 
     def __init__(self, input_dim: int, feature_dim: int = 50, hidden_dim: int = 512):
         super().__init__(nn.Linear(input_dim, hidden_dim), nn.ReLU(), nn.Linear(hidden_dim, feature_dim))
+
+    def forward(self, vector: th.Tensor) -> th.Tensor:
+        return super().forward(vector.flatten(1))
+
+
+class StepEncoder(VectorEncoder):
+    """:class:`VectorEncoder` applied to each step of a history ``[B, T, d]`` on its own: ``[B, T, D]`` (a ``[B, d]``
+    vector is one step, ``[B, 1, D]``): one token per step for the transformer fusion."""
+
+    def forward(self, vector: th.Tensor) -> th.Tensor:
+        return nn.Sequential.forward(self, vector if vector.dim() == 3 else vector.unsqueeze(1))
 
 
 def _check_image_space(key: str, space: spaces.Space) -> spaces.Box:
@@ -182,9 +204,11 @@ def _check_image_space(key: str, space: spaces.Space) -> spaces.Box:
 
 
 def _check_vector_space(key: str, space: spaces.Space) -> spaces.Box:
-    if not isinstance(space, spaces.Box) or len(space.shape) != 1:
+    if not isinstance(space, spaces.Box) or len(space.shape) not in (1, 2):
         shape = getattr(space, "shape", None)
-        raise ValueError(f"Vector key {key!r} must be a 1-D Box; got {type(space).__name__} of shape {shape}.")
+        raise ValueError(
+            f"Vector key {key!r} must be a 1-D Box (d,) or a history (T, d); got {type(space).__name__} of shape {shape}."
+        )
     return space
 
 
@@ -194,14 +218,17 @@ def modality_encoders(
     vector_keys: Sequence[str],
     feature_dim: int = 50,
     vector_hidden_dim: int = 512,
+    tokens: bool = False,
 ) -> nn.ModuleDict:
     """One encoder per key, after checking the keys against the space: what every multimodal extractor starts with.
 
     :param observation_space: a ``spaces.Dict`` holding at least the named keys
     :param image_keys: keys of uint8 channel-first images (a :class:`ConvEncoder` each)
-    :param vector_keys: keys of 1-D vectors (a :class:`VectorEncoder` each)
-    :param feature_dim: size of each per-modality code c_t (50)
+    :param vector_keys: keys of vectors (a :class:`VectorEncoder` each): 1-D ``(d,)`` or a history ``(T, d)``
+    :param feature_dim: size of each per-modality code c_t (50); with ``tokens``, the token width
     :param vector_hidden_dim: hidden width of the vector encoders (512)
+    :param tokens: the transformer fusion's encoders: conv trunks without their heads (they return the maps) and
+        :class:`StepEncoder` (a token per step) for the vectors
     :return: key -> encoder, image keys first; raises ``ValueError`` naming the problem and the fix
     """
     if not isinstance(observation_space, spaces.Dict):
@@ -222,9 +249,11 @@ def modality_encoders(
             raise ValueError(f"Key {key!r} holds a nested Dict space; flatten it into top-level keys first.")
     encoders = nn.ModuleDict()
     for key in image_keys:
-        encoders[key] = ConvEncoder(_check_image_space(key, observation_space[key]), feature_dim)
+        encoders[key] = ConvEncoder(_check_image_space(key, observation_space[key]), None if tokens else feature_dim)
     for key in vector_keys:
-        encoders[key] = VectorEncoder(
-            _check_vector_space(key, observation_space[key]).shape[0], feature_dim, vector_hidden_dim
-        )
+        shape = _check_vector_space(key, observation_space[key]).shape
+        if tokens:
+            encoders[key] = StepEncoder(shape[-1], feature_dim, vector_hidden_dim)
+        else:
+            encoders[key] = VectorEncoder(int(np.prod(shape)), feature_dim, vector_hidden_dim)
     return encoders

@@ -1,0 +1,200 @@
+"""The transformer fusion (issue 26): its tokens, its attention across sensors, a vector sensor's history, and MIB and
+LocoTransformer (SAC) with it training, saving and loading on two and four sensors, in fp32 and bf16."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch as th
+from conftest import TinyMultimodalEnv, tiny_policy_kwargs
+from gymnasium import spaces
+
+from sb3_mib.baselines.common import ConcatExtractor
+from sb3_mib.envs.history import VectorHistory
+from sb3_mib.mib.extractor import MIBExtractor
+from sb3_mib.nn.fusion import TransformerFusion
+from sb3_mib.registry import METHODS, make
+
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
+
+FOUR_SENSORS = spaces.Dict(
+    {
+        "image": spaces.Box(0, 255, (9, 48, 48), np.uint8),
+        "depth": spaces.Box(0, 255, (3, 48, 48), np.uint8),
+        "proprio": spaces.Box(-np.inf, np.inf, (24,), np.float32),
+        "touch": spaces.Box(0, np.inf, (3, 2), np.float32),  # a history: 3 steps of 2 feet
+    }
+)
+KEYS = {"image_keys": ("image", "depth"), "vector_keys": ("proprio", "touch")}
+
+
+def four_sensor_batch(batch: int = 5) -> dict[str, th.Tensor]:
+    generator = th.Generator().manual_seed(0)
+    return {
+        "image": th.rand(batch, 9, 48, 48, generator=generator),
+        "depth": th.rand(batch, 3, 48, 48, generator=generator),
+        "proprio": th.randn(batch, 24, generator=generator),
+        "touch": th.rand(batch, 3, 2, generator=generator),
+    }
+
+
+def codes(extractor, observations):
+    return {key: encoder(observations[key]) for key, encoder in extractor.encoders.items()}
+
+
+def test_tokens_one_per_cell_per_vector_and_per_step_of_a_history():
+    extractor = MIBExtractor(FOUR_SENSORS, fusion="transformer", token_dim=32, **KEYS)
+    mixer = extractor.mixer
+    assert isinstance(mixer, TransformerFusion)
+    observations = four_sensor_batch()
+    sensor_codes = codes(extractor, observations)
+    assert sensor_codes["image"].shape == (5, 32, 17, 17)  # the trunk's maps (48 -> 23 -> 21 -> 19 -> 17), no head
+    assert sensor_codes["touch"].shape == (5, 3, 32)  # one code per step
+    assert mixer.num_tokens == 16 + 16 + 1 + 3
+    assert mixer.tokens(sensor_codes).shape == (5, 36, 32)
+    assert [mixer.token_slices[key] for key in ("image", "depth", "proprio", "touch")] == [
+        slice(0, 16), slice(16, 32), slice(32, 33), slice(33, 36),
+    ]  # fmt: skip
+    assert mixer(sensor_codes).shape == (5, 4 * 32) and mixer.output_dim == 128
+    assert extractor(observations).shape == (5, 50)  # j_t, what the bottleneck reads
+    mean, std = extractor.bottleneck(extractor(observations))
+    assert mean.shape == std.shape == (5, 50)
+    attention = mixer.attention(sensor_codes)
+    assert attention.shape == (2, 5, 36, 36)  # layers, batch, from, to
+    th.testing.assert_close(attention.sum(dim=-1), th.ones(2, 5, 36))
+
+
+def test_each_sensor_reads_the_others_through_attention():
+    """Dropping one sensor's tokens changes what every other sensor's pooled token holds, and j_t; the MLP fusion's
+    per-sensor codes, by contrast, never see another sensor."""
+    extractor = MIBExtractor(FOUR_SENSORS, fusion="transformer", token_dim=32, **KEYS)
+    sensor_codes = codes(extractor, four_sensor_batch())
+    mixer = extractor.mixer
+    assert mixer is not None
+    full = mixer(sensor_codes)
+    for dropped in ("image", "proprio", "touch"):
+        without = mixer(sensor_codes, drop=(dropped,))
+        for index, sensor in enumerate(mixer.sensors):
+            columns = slice(index * 32, (index + 1) * 32)
+            if sensor == dropped:
+                assert th.count_nonzero(without[:, columns]) == 0
+            else:
+                assert (without[:, columns] - full[:, columns]).abs().max() > 1e-3, (dropped, sensor)
+        assert not th.allclose(extractor.fusion(without), extractor.fusion(full))
+    with pytest.raises(ValueError, match="unknown sensors"):
+        mixer(sensor_codes, drop=("lidar",))
+    with pytest.raises(ValueError, match="every sensor"):
+        mixer(sensor_codes, drop=tuple(mixer.token_slices))
+
+
+def test_the_mlp_fusion_reads_a_history_flattened_and_keeps_its_numbers():
+    flat = MIBExtractor(FOUR_SENSORS, **KEYS)
+    assert flat.mixer is None and flat.encoders["touch"][0].in_features == 3 * 2
+    assert flat(four_sensor_batch()).shape == (5, 50)
+    th.manual_seed(0)
+    paper = MIBExtractor(TinyMultimodalEnv().observation_space)
+    th.manual_seed(0)
+    named = MIBExtractor(TinyMultimodalEnv().observation_space, fusion="mlp", token_dim=8)
+    for a, b in zip(paper.state_dict().values(), named.state_dict().values(), strict=True):
+        assert th.equal(a, b)  # the fusion's options leave the paper's model and its initialisation alone
+
+
+def test_the_concatenation_baselines_take_the_fusion_too():
+    loco = ConcatExtractor(FOUR_SENSORS, fusion="transformer", token_dim=32, **KEYS)
+    assert loco.features_dim == 4 * 32 and loco(four_sensor_batch()).shape == (5, 128)
+    assert ConcatExtractor(FOUR_SENSORS, **KEYS).features_dim == 4 * 50
+
+
+def test_bad_fusion_options_get_clear_errors():
+    space = TinyMultimodalEnv().observation_space
+    with pytest.raises(ValueError, match="fusion must be one of"):
+        MIBExtractor(space, fusion="attention")
+    with pytest.raises(ValueError, match="multiple of num_heads"):
+        MIBExtractor(space, fusion="transformer", token_dim=30, fusion_heads=4)
+    with pytest.raises(ValueError, match="fusion='mlp'"):
+        make("curl_sac", TinyMultimodalEnv(), policy_kwargs={"features_extractor_kwargs": {"fusion": "transformer"}})
+
+
+class HistoryEnv(TinyMultimodalEnv):
+    """The tiny env with a step counter in its proprio, to read the history's order."""
+
+    def _obs(self):
+        observation = super()._obs()
+        observation["proprio"][-1] = self.t
+        return observation
+
+
+def test_vector_history_keeps_the_last_readings_oldest_first():
+    env = VectorHistory(HistoryEnv(), 3)
+    assert env.observation_space["proprio"].shape == (3, 4) and env.observation_space["image"].shape == (9, 16, 16)
+    observation, _ = env.reset(seed=0)
+    assert env.observation_space.contains(observation)
+    np.testing.assert_array_equal(observation["proprio"][:, -1], [0, 0, 0])  # filled with the first reading
+    for _ in range(4):
+        observation, *_ = env.step(env.action_space.sample())
+    np.testing.assert_array_equal(observation["proprio"][:, -1], [2, 3, 4])
+    observation, _ = env.reset()
+    np.testing.assert_array_equal(observation["proprio"][:, -1], [0, 0, 0])
+    with pytest.raises(ValueError, match="vector_history must be an integer >= 1"):
+        VectorHistory(HistoryEnv(), 0)
+    with pytest.raises(ValueError, match="1-D vector sensors"):
+        VectorHistory(HistoryEnv(), 2, keys=("image",))
+
+
+class FourSensorEnv(TinyMultimodalEnv):
+    """The tiny env with a depth image (the goal's distance) and two 'feet' touching when the point is slow."""
+
+    def __init__(self):
+        super().__init__()
+        self.observation_space = spaces.Dict(
+            {
+                **self.observation_space.spaces,
+                "depth": spaces.Box(0, 255, (3, 16, 16), np.uint8),
+                "touch": spaces.Box(0, np.inf, (2,), np.float32),
+            }
+        )
+
+    def _obs(self):
+        observation = super()._obs()
+        colour = observation["image"].reshape(3, 3, 16, 16)
+        observation["depth"] = colour.max(axis=1)
+        observation["touch"] = np.full(2, float(np.abs(self.velocity).sum() < 0.1), np.float32)
+        return observation
+
+
+def tiny(name: str, env, precision: str = "fp32", **policy_kwargs):
+    kwargs = tiny_policy_kwargs(name)
+    kwargs.update(policy_kwargs)
+    return make(
+        name, env, policy_kwargs=kwargs, buffer_size=300, learning_starts=50, batch_size=16, seed=0,
+        initial_burst=False, precision=precision,
+    )  # fmt: skip
+
+
+@pytest.mark.parametrize("precision", ["fp32", "bf16"])
+@pytest.mark.parametrize(
+    "name, env_class, keys",
+    [
+        ("mib_transformer", TinyMultimodalEnv, {}),
+        ("mib_transformer", FourSensorEnv, KEYS),
+        ("locotransformer_sac", FourSensorEnv, KEYS),
+    ],
+)
+def test_transformer_fusion_trains_saves_loads_and_predicts_the_same(name, env_class, keys, precision, tmp_path):
+    env = VectorHistory(env_class(), 2, keys=("proprio", "touch") if keys else ("proprio",))
+    model = tiny(name, env, precision, **keys)
+    start = {key: value.clone() for key, value in model.policy.state_dict().items()}
+    model.learn(120)
+    mixer = model.policy.encoder.mixer
+    assert mixer is not None and model._n_updates == 70
+    moved = [key for key, value in model.policy.state_dict().items() if "mixer" in key and not th.equal(value, start[key])]
+    assert any("blocks.1.attention.qkv" in key for key in moved) and any("cell_projections" in key for key in moved)
+    model.save(tmp_path / "model.zip")
+    loaded = METHODS[name].algorithm.load(tmp_path / "model.zip", env=env)
+    assert loaded.policy.encoder.fusion_kind == "transformer" and loaded.precision == model.precision
+    for (key, a), b in zip(model.policy.state_dict().items(), loaded.policy.state_dict().values(), strict=True):
+        assert th.equal(a, b), key
+    obs = {key: value.cpu().numpy() for key, value in model.replay_buffer.sample(8).observations.items()}
+    np.testing.assert_array_equal(model.predict(obs, deterministic=True)[0], loaded.predict(obs, deterministic=True)[0])
+    loaded.learn(20, reset_num_timesteps=False)  # and it trains on after loading
+    assert loaded._n_updates == 90
