@@ -32,15 +32,14 @@ class VectorHistory(gym.ObservationWrapper):
             raise ValueError(f"VectorHistory needs a Dict observation space, got {space}")
         if isinstance(steps, bool) or not isinstance(steps, int | np.integer) or steps < 1:
             raise ValueError(f"vector_history must be an integer >= 1, got {steps!r}")
-        for key in keys:
-            if key not in space.spaces or len(space[key].shape) != 1:
-                raise ValueError(f"VectorHistory needs 1-D vector sensors; {key!r} is {space.spaces.get(key)}")
         self.steps, self.keys = int(steps), tuple(keys)
         histories = {}
         for key in self.keys:
-            box = space[key]
-            low, high = np.broadcast_to(box.low, (self.steps, *box.shape)), np.broadcast_to(box.high, (self.steps, *box.shape))
-            histories[key] = spaces.Box(low, high, dtype=box.dtype)
+            box = space.spaces.get(key)
+            if not isinstance(box, spaces.Box) or len(box.shape) != 1:
+                raise ValueError(f"VectorHistory needs 1-D vector sensors; {key!r} is {box}")
+            shape = (self.steps, *box.shape)
+            histories[key] = spaces.Box(np.broadcast_to(box.low, shape), np.broadcast_to(box.high, shape), dtype=box.dtype)  # type: ignore[arg-type]
         self.observation_space = spaces.Dict({**space.spaces, **histories})
         self._histories: dict[str, np.ndarray] = {}
 
