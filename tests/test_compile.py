@@ -116,7 +116,7 @@ def test_the_draw_inside_the_graph_compiles_with_eager_numbers():
 FRAMES = {"curl_sac": NoisyImageEnv}
 
 
-@pytest.mark.parametrize("name", [*registered("mib")[1:], *registered("baselines")])
+@pytest.mark.parametrize("name", [*registered("mib")[1:], *registered("baselines"), "locotransformer_sac"])
 def test_each_contender_compiles_to_one_graph_with_eager_numbers(name):
     assert_same_training(name, AOT_EAGER, env=FRAMES.get(name, TinyMultimodalEnv)())
 

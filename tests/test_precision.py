@@ -24,6 +24,9 @@ pytestmark = pytest.mark.usefixtures("one_torch_thread")
 # within 0.5%); gradient cosines >= 0.999 for the critics and actors, >= 0.991 for MIB's representation gradient.
 LOSS_RTOL, LOSS_ATOL = 0.05, 0.02
 GRADIENT_COSINE = 0.98
+# The transformer's representation gradient, at the InfoNCE's chance level on the tiny env, is small beside bf16's
+# rounding: cosine 0.946 (0.965 with its attention in fp32, 0.986 with its whole layers in fp32); its critic's 0.998.
+GRADIENT_COSINE_BY_ROLE = {("mib_transformer", "representation"): 0.9}
 
 
 def build(name: str, precision: str, env=None, **overrides):
@@ -92,7 +95,7 @@ def compare_one_minibatch(name: str, tf32: bool = False, **overrides) -> None:
             assert actual_grads[role].item() == pytest.approx(grad.item(), rel=LOSS_RTOL, abs=1e-3)
             continue
         cosine = th.nn.functional.cosine_similarity(actual_grads[role], grad, dim=0).item()
-        assert cosine > GRADIENT_COSINE, (role, cosine)
+        assert cosine > GRADIENT_COSINE_BY_ROLE.get((name, role), GRADIENT_COSINE), (role, cosine)
 
 
 @pytest.mark.parametrize("name", sorted(name for name, contender in METHODS.items() if not contender.env_kwargs))
@@ -130,12 +133,19 @@ def test_bf16_step_reads_the_weights_its_optimizer_steps_left():
     th.testing.assert_close(q_after, q_fresh, rtol=0, atol=0)
 
 
-def test_bf16_loss_trajectories_track_fp32_over_hundreds_of_updates():
+# Two trajectories drift apart from any rounding difference. Measured on a 2-core Xeon Skylake: MIB's windows within
+# 10%; the transformer's critic loss 27% apart in its fourth window (0.36 against 0.46) and 9% at the end, a drift as
+# large with its transformer layers run in fp32 (0.45), so it is the run's sensitivity to rounding, not the attention's.
+TRAJECTORY_RTOL = {"mib": 0.1, "mib_transformer": 0.35}
+
+
+@pytest.mark.parametrize("name", ["mib", "mib_transformer"])
+def test_bf16_loss_trajectories_track_fp32_over_hundreds_of_updates(name):
     """300 updates on the same minibatches and noise: bf16's critic, actor and MIB losses follow fp32's, window by
-    window, and both fall the same way."""
+    window, and both fall the same way (with either fusion: the transformer's softmax is fp32)."""
     trajectories = {}
     for precision in ("fp32", "bf16"):
-        model = build("mib", precision, env=TinyMultimodalEnv())
+        model = build(name, precision, env=TinyMultimodalEnv())
         model.learn(64)
         model.set_logger(configure(folder=None, format_strings=[]))
         np.random.seed(1)
@@ -147,7 +157,7 @@ def test_bf16_loss_trajectories_track_fp32_over_hundreds_of_updates():
         trajectories[precision] = {key: th.stack(values).reshape(-1, 50).mean(dim=1) for key, values in metrics.items()}
     for key in ("critic_loss", "info_nce", "kl"):
         fp32, bf16 = trajectories["fp32"][key], trajectories["bf16"][key]
-        assert th.allclose(bf16, fp32, rtol=0.1, atol=0.05), (key, fp32, bf16)
+        assert th.allclose(bf16, fp32, rtol=TRAJECTORY_RTOL[name], atol=0.05), (key, fp32, bf16)
     assert trajectories["bf16"]["info_nce"][-1] < trajectories["bf16"]["info_nce"][0]  # it learns
 
 

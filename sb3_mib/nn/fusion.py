@@ -50,13 +50,15 @@ class _Attention(nn.Module):
         if dim % num_heads:
             raise ValueError(f"token_dim ({dim}) must be a multiple of num_heads ({num_heads})")
         self.num_heads = num_heads
-        self.qkv = nn.Linear(dim, 3 * dim)
+        # No biases: a key bias shifts every score of a query alike, so softmax cancels it and its gradient is rounding
+        # noise, which Adam would scale up to full-size steps.
+        self.qkv = nn.Linear(dim, 3 * dim, bias=False)
         self.out = nn.Linear(dim, dim)
 
     def weights(self, x: th.Tensor, hidden: th.Tensor | None) -> tuple[th.Tensor, th.Tensor]:
         """The attention weights ``[B, heads, N, N]`` (fp32) and the values ``[B, heads, N, D / heads]``."""
         batch, tokens, dim = x.shape
-        q, k, v = self.qkv(x).view(batch, tokens, 3, self.num_heads, dim // self.num_heads).permute(2, 0, 3, 1, 4)
+        q, k, v = self.qkv(x).reshape(batch, tokens, 3, self.num_heads, dim // self.num_heads).permute(2, 0, 3, 1, 4)
         scores = (q @ k.transpose(-2, -1)).float() / math.sqrt(dim // self.num_heads)
         if hidden is not None:  # keys of dropped sensors: no token attends to them
             scores = scores.masked_fill(hidden, float("-inf"))
@@ -167,6 +169,9 @@ class TransformerFusion(nn.Module):
             code = codes[sensor]
             if sensor in self.cell_projections:
                 cells = F.adaptive_avg_pool2d(code, self.grid).flatten(2).transpose(1, 2)  # [B, G^2, C]
+                # A copy in row-major order: the pooled maps' strides (channels-last, or a grid larger than the maps)
+                # are ones that compiled code's traced strides can disagree with.
+                cells = cells.clone(memory_format=th.contiguous_format)
                 token = self.cell_projections[sensor](cells) + self.cell_embeddings[sensor]
             else:
                 steps = code if code.dim() == 3 else code.unsqueeze(1)
