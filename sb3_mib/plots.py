@@ -9,6 +9,12 @@ robustness``: one panel per condition). Runs are interpolated onto a common grid
 them reached. Example::
 
     python -m sb3_mib.plots --env sb3_mib/HurdleWalkerWalk-v0 -f logs --algo mib_sac sac -o curves.png
+
+``python -m sb3_mib.plots attention MODEL.zip --env ...`` draws instead, for a few frames of one episode of a model
+with the transformer fusion, the image with the attention that the proprio token pays to each of its cells
+(:mod:`sb3_mib.experiments.attention`)::
+
+    python -m sb3_mib.plots attention model.zip --env sb3_mib/HurdleWalkerWalk-v0 --env-kwargs image_size:48 -o attention.png
 """
 
 from __future__ import annotations
@@ -48,13 +54,66 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def build_attention_parser() -> argparse.ArgumentParser:
+    """The command line of ``python -m sb3_mib.plots attention``."""
+    parser = argparse.ArgumentParser(
+        prog="python -m sb3_mib.plots attention", description="Attention maps of a model with the transformer fusion."
+    )
+    parser.add_argument("model", type=Path, help="the saved model (.zip)")
+    parser.add_argument("--env", required=True, help="env id, e.g. sb3_mib/HurdleWalkerWalk-v0")
+    parser.add_argument("--env-kwargs", nargs="+", default=[], help="the env options it trained with (image_size:48 ...)")
+    parser.add_argument("--algo", default="mib_sac", help="the algorithm that saved it (mib_sac; vanilla_sac, ...)")
+    parser.add_argument("--steps", nargs="+", type=int, default=[0, 50, 100, 150], help="agent steps to draw")
+    parser.add_argument("--image", default="image", help="the image key whose cells to show (image, depth)")
+    parser.add_argument("--query", default="proprio", help="the sensor whose token attends (proprio, touch)")
+    parser.add_argument("--seed", type=int, default=0, help="the episode's reset seed")
+    parser.add_argument("-o", "--output", type=Path, default=Path("attention.png"), help="PNG file")
+    return parser
+
+
+def attention_main(argv: Sequence[str]) -> Path:
+    """Run ``python -m sb3_mib.plots attention``; returns the PNG's path."""
+    import gymnasium as gym
+
+    from sb3_mib.experiments.arguments import parse_key_values
+    from sb3_mib.experiments.attention import attention_frames, draw_attention
+    from sb3_mib.experiments.evaluation import known_algorithms
+    from sb3_mib.experiments.rollouts import load_for_evaluation
+
+    args = build_attention_parser().parse_args(argv)
+    try:
+        check_env_id(args.env)
+        algorithms = known_algorithms()
+        if args.algo not in algorithms:
+            raise ValueError(f"unknown --algo {args.algo!r}; known: {sorted(algorithms)}")
+        if not args.model.is_file():
+            raise FileNotFoundError(f"model {str(args.model)!r} does not exist (a .zip saved by SB3)")
+        if min(args.steps) < 0:
+            raise ValueError(f"--steps must be >= 0, got {args.steps}")
+        model = load_for_evaluation(algorithms[args.algo], args.model)
+        env = gym.make(args.env, **parse_key_values(args.env_kwargs))
+        frames = attention_frames(model, env, args.steps, args.image, args.query, args.seed)
+        where = f"where the {args.query} token looks in the {args.image}"
+        title = f"{args.env}: {where} ({args.model.name}, mean of heads and layers)"
+        draw_attention(frames, title, args.output, args.query)
+    except (ValueError, FileNotFoundError) as error:
+        raise SystemExit(f"sb3_mib.plots attention: error: {error}") from error
+    for frame in frames:
+        print(f"step {frame.step}: {100 * frame.share:.1f}% of the {args.query} token's attention on the {args.image}")
+    print(f"Wrote {args.output}")
+    return args.output
+
+
 def main(argv: Sequence[str] | None = None) -> Path:
-    """Run the plot command.
+    """Run the plot command (``attention ...``: :func:`attention_main`).
 
     :param argv: arguments without the program name (default: ``sys.argv[1:]``).
     :return: the PNG's path.
     :raises SystemExit: with a one-line message on a bad input.
     """
+    argv = sys.argv[1:] if argv is None else list(argv)
+    if argv[:1] == ["attention"]:
+        return attention_main(argv[1:])
     args = build_parser().parse_args(argv)
     try:
         check_env_id(args.env)

@@ -198,3 +198,34 @@ def test_transformer_fusion_trains_saves_loads_and_predicts_the_same(name, env_c
     np.testing.assert_array_equal(model.predict(obs, deterministic=True)[0], loaded.predict(obs, deterministic=True)[0])
     loaded.learn(20, reset_num_timesteps=False)  # and it trains on after loading
     assert loaded._n_updates == 90
+
+
+def test_attention_maps_of_a_trained_model_are_drawn(tmp_path):
+    """``python -m sb3_mib.plots attention`` on a model trained on a hurdle task: a PNG, and for each frame the
+    proprio token's attention over the image's 4 x 4 cells (fractions summing to 1) and the image's share of it."""
+    import gymnasium as gym
+
+    from sb3_mib import plots
+    from sb3_mib.experiments.attention import attention_frames
+
+    env_kwargs = {"image_size": 32, "render_quality": "fast", "max_episode_steps": 20}
+    env = gym.make("sb3_mib/HurdleWalkerWalk-v0", **env_kwargs)
+    model = tiny("mib_transformer", env)
+    model.learn(60)
+    model.save(tmp_path / "model.zip")
+    frames = attention_frames(model, env, [0, 5, 30])  # step 30 lies past the 20-step episode's end
+    assert [frame.step for frame in frames] == [0, 5]
+    for frame in frames:
+        assert frame.image.shape == (32, 32, 3) and frame.image.dtype == np.uint8
+        assert frame.cells.shape == (4, 4) and frame.cells.sum() == pytest.approx(1.0, abs=1e-5)
+        assert 0.0 < frame.share < 1.0  # the rest goes to the proprio token itself
+    kwargs = ["--env-kwargs", "image_size:32", "render_quality:'fast'", "max_episode_steps:20"]
+    png = plots.main(["attention", str(tmp_path / "model.zip"), "--env", "sb3_mib/HurdleWalkerWalk-v0", *kwargs,
+                      "--steps", "0", "5", "-o", str(tmp_path / "attention.png")])  # fmt: skip
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    tiny("mib", env).save(tmp_path / "mlp.zip")
+    with pytest.raises(SystemExit, match="no transformer fusion"):
+        plots.main(["attention", str(tmp_path / "mlp.zip"), "--env", "sb3_mib/HurdleWalkerWalk-v0", *kwargs])
+    with pytest.raises(SystemExit, match="query sensor 'touch'"):
+        plots.main(["attention", str(tmp_path / "model.zip"), "--env", "sb3_mib/HurdleWalkerWalk-v0", *kwargs,
+                    "--query", "touch"])  # fmt: skip
