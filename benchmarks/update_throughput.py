@@ -26,6 +26,13 @@ fp32 speed moves by 10-20% between runs), with its range; the 3x target is judge
 GEMM (this CPU's matmul peak, as torch reaches it) and MIB's image encoder alone (forward and backward at the
 paper's batch), and reports the fraction of that peak the encoder reaches.
 
+With ``--fusion`` it measures the transformer fusion's update against the MLP fusion's (issue 26), side by side:
+MIB against MIB (transformer), and Vanilla SAC against LocoTransformer (SAC), in the precision ``"auto"`` picks
+here. The target at the paper's size: MIB (transformer)'s time per step at most 1.3x MIB's. Besides the ratio of the
+medians it reports the paired one (each round's two timings back to back).
+
+    python benchmarks/update_throughput.py --fusion --rounds 7
+
 With ``--actor-pass`` it measures the cost of SAC-AE's step order (issue 17): the actor judged on the encoder as the
 critic's step left it, one more forward pass without gradient every actor update, against the order before, where
 the actor reused the step's features from before the critic's step (emulated here by handing the actor step those
@@ -56,6 +63,7 @@ from sb3_mib.registry import make
 
 COMPILE_METHODS = ("mib", "mib_non_loss", "vanilla_sac", "drq_sac", "db_sac", "mummi_sac")
 ACTOR_PASS_METHODS = ("mib", "vanilla_sac")
+FUSION_PAIRS = {"mib": "mib_transformer", "vanilla_sac": "locotransformer_sac"}  # MLP fusion -> transformer fusion
 
 
 class PaperShapedEnv(gym.Env):
@@ -95,6 +103,8 @@ def build(variant: str, env: gym.Env, batch_size: int, device: str):
     if variant.endswith(("/eager", "/compiled")):
         name, mode = variant.split("/")
         return make(name, env, replay_buffer_class=DictReplayBuffer, compile=mode == "compiled", **common)
+    if variant.endswith("/fusion"):
+        return make(variant.split("/")[0], env, replay_buffer_class=DictReplayBuffer, **common)
     if variant.endswith(("/sac_ae_order", "/previous_order")):
         name, order = variant.split("/")
         model = make(name, env, replay_buffer_class=DictReplayBuffer, **common)
@@ -238,6 +248,7 @@ def main() -> None:
     parser.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: torch's choice)")
     parser.add_argument("--compile", action="store_true", help="eager against compile=True, per method")
     parser.add_argument("--actor-pass", action="store_true", help="SAC-AE's order against the previous one (issue 17)")
+    parser.add_argument("--fusion", action="store_true", help="the transformer fusion against the MLP fusion (issue 26)")
     parser.add_argument("--methods", default=",".join(COMPILE_METHODS), help="methods of --compile and --precision")
     parser.add_argument("--precision", nargs="+", choices=["auto", "fp32", "bf16"], default=None, help="precisions to compare")
     parser.add_argument("--tf32", choices=["default", "on", "off"], default="default", help="TF32 matmuls and convs on CUDA")
@@ -318,6 +329,26 @@ def main() -> None:
                       paired_ratio_ranges=paired_ranges)  # fmt: skip
         suffix = "_compile" if args.compile else ""
         output = args.output or results_dir / f"update_throughput_precision{suffix}_{device.split(':')[0]}.json"
+    elif args.fusion:
+        variants = [f"{name}/fusion" for pair in FUSION_PAIRS.items() for name in pair]
+        samples, results, _ = measure(variants, args, device)
+        time_ratios, paired_ranges = {}, {}
+        for mlp, transformer in FUSION_PAIRS.items():
+            name = f"{transformer} / {mlp} time per step"
+            time_ratios[name] = results[f"{mlp}/fusion"] / results[f"{transformer}/fusion"]
+            paired = np.divide(samples[f"{mlp}/fusion"], samples[f"{transformer}/fusion"])
+            time_ratios[name + ", paired"] = float(np.median(paired))
+            paired_ranges[name] = (float(paired.min()), float(paired.max()))
+            print(f"{name:52s} {time_ratios[name]:.3f}x  paired {time_ratios[name + ', paired']:.3f}x "
+                  f"(rounds {paired.min():.2f}-{paired.max():.2f}x)")  # fmt: skip
+        measured = time_ratios["mib_transformer / mib time per step, paired"]
+        targets = {"mib_transformer / mib time per step <= 1.3 (paired median)": measured <= 1.3}
+        for name, met in targets.items():
+            print(f"target {name}: measured {measured:.3f}: {'met' if met else 'MISSED'}")
+        precision = hardware.resolve_precision("auto", device)[0]
+        report.update(samples=samples, steps_per_second=results, time_ratios=time_ratios, paired_ratio_ranges=paired_ranges,
+                      targets_met=targets, precision=precision)  # fmt: skip
+        output = args.output or results_dir / f"update_throughput_fusion_{device.split(':')[0]}.json"
     elif args.actor_pass:
         variants = [f"{name}/{order}" for name in ACTOR_PASS_METHODS for order in ("sac_ae_order", "previous_order")]
         samples, results, _ = measure(variants, args, device)
