@@ -158,7 +158,7 @@ def plan(args: argparse.Namespace, python: str, device: str) -> list[tuple[str, 
         (
             "cuda_tests",
             [python, "-m", "pytest", "-q", "-p", "no:cacheprovider", "tests/test_cuda.py", "-k", "not _losses_and_gradients"],
-            120,
+            160,
         ),
         (
             "training_throughput",
@@ -191,7 +191,7 @@ def plan(args: argparse.Namespace, python: str, device: str) -> list[tuple[str, 
             )
         )
     test = [python, "-m", "pytest", "-q", "-p", "no:cacheprovider", "tests/test_cuda.py", "-k", "_losses_and_gradients"]
-    steps.append(("precision_equivalence_tests", [*test, f"--junitxml={JUNIT}"], 75))
+    steps.append(("precision_equivalence_tests", [*test, f"--junitxml={JUNIT}"], 90))
     steps.append(
         (
             "fast_path_training",

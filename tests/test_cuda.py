@@ -30,12 +30,23 @@ def full_precision_matmuls():
     th.backends.cuda.matmul.allow_tf32, th.backends.cudnn.allow_tf32 = matmul, cudnn
 
 
+FUSED = ("mib", "mib_transformer", "locotransformer_sac")  # both fusions
+
+
 @pytest.mark.parametrize("storage", ["device", "host"])
 def test_cuda_graph_step_matches_eager(storage):
     counters = th._dynamo.utils.counters
     counters.clear()
     # compile=True on CUDA: inductor, "reduce-overhead"; one graph per variant of the step.
     assert_same_training("mib", {"fullgraph": True}, device="cuda", replay_buffer_kwargs={"storage": storage})
+    assert not counters["inductor"]["cudagraph_skips"], "every graph must replay as a CUDA graph"
+
+
+def test_cuda_graph_step_matches_eager_with_the_transformer_fusion():
+    """The transformer fusion's step (issue 26) under inductor and CUDA graphs, as the MLP fusion's."""
+    counters = th._dynamo.utils.counters
+    counters.clear()
+    assert_same_training("mib_transformer", {"fullgraph": True}, device="cuda", replay_buffer_kwargs={"storage": "device"})
     assert not counters["inductor"]["cudagraph_skips"], "every graph must replay as a CUDA graph"
 
 
@@ -59,11 +70,11 @@ def test_gpu_resident_buffer_gives_the_host_buffers_batches(n_envs):
     assert sampled.observations["image"].is_cuda and sampled.observations["image"].dtype == th.uint8
 
 
-@pytest.mark.parametrize("name", ["mib", *(n for n in registered("baselines") if n != "vanilla_sac")])  # DrQ's, K=M=1
+@pytest.mark.parametrize("name", [*FUSED, *(n for n in registered("baselines") if n != "vanilla_sac")])  # DrQ's, K=M=1
 def test_bf16_losses_and_gradients_match_fp32_on_cuda(name):
     compare_one_minibatch(name, device="cuda")
 
 
-@pytest.mark.parametrize("name", ["mib", *(n for n in registered("baselines") if n != "vanilla_sac")])  # DrQ's, K=M=1
+@pytest.mark.parametrize("name", [*FUSED, *(n for n in registered("baselines") if n != "vanilla_sac")])  # DrQ's, K=M=1
 def test_tf32_losses_and_gradients_match_fp32_on_cuda(name):
     compare_one_minibatch(name, tf32=True, device="cuda")
