@@ -15,7 +15,7 @@ import torch as th
 from conftest import NoisyImageEnv, TinyMultimodalEnv, registered, tiny_policy_kwargs
 from stable_baselines3.common.logger import configure
 
-from sb3_mib import SAC
+from sb3_mib import SAC, hardware
 from sb3_mib.registry import make, method_kwargs
 
 LEARNING_STARTS, BATCH = 64, 16
@@ -147,6 +147,11 @@ def test_compile_refuses_sb3_policies():
         SAC("MultiInputPolicy", TinyMultimodalEnv(), compile=True, buffer_size=100)
 
 
+@pytest.mark.skipif(
+    not hardware.native_bf16("cpu"),
+    reason="this CPU emulates bf16, so precision='auto' never compiles it here (and it is a 4.5-minute compile on 2 cores); "
+    "it is checked where bf16 is native (AMX, AVX512-BF16), and benchmarks/gpu_check.py's fast-path run trains it on a GPU",
+)
 def test_inductor_step_in_bf16_matches_bf16_eager_up_to_rounding():
     """bf16 compiled is bf16 eager with other roundings: inductor computes the pointwise chains between the bf16
     matmuls in fp32. The same losses within bf16's tolerance, and parameters that moved the same way."""
