@@ -104,7 +104,7 @@ def build(variant: str, env: gym.Env, batch_size: int, device: str):
         name, mode = variant.split("/")
         return make(name, env, replay_buffer_class=DictReplayBuffer, compile=mode == "compiled", **common)
     if variant.endswith("/fusion"):
-        return make(variant.split("/")[0], env, replay_buffer_class=DictReplayBuffer, **common)
+        return make(variant.split("/")[0], env, replay_buffer_class=DictReplayBuffer, precision="auto", **common)
     if variant.endswith(("/sac_ae_order", "/previous_order")):
         name, order = variant.split("/")
         model = make(name, env, replay_buffer_class=DictReplayBuffer, **common)

@@ -183,7 +183,8 @@ METHODS: dict[str, Method] = {
     ),
     "vanilla_sac": _VANILLA,
     # LocoTransformer (Yang et al., ICLR 2022) on the SAC-AE engine: Vanilla SAC with the transformer fusion, no
-    # auxiliary loss, so that MIB (transformer) against it separates the bottleneck from the fusion.
+    # auxiliary loss and no shift (Vanilla SAC's reading). Against vanilla_sac it changes the fusion alone; against
+    # mib_transformer, MIB's loss, fusion MLP and bottleneck, and MIB's random shift.
     "locotransformer_sac": _VANILLA.variant("LocoTransformer (SAC)", **TRANSFORMER_FUSION),
     # The other reading of the paper's Vanilla SAC: the same, with MIB's random shift (see vanilla_sac.py).
     "vanilla_sac_shift": _VANILLA.variant("Vanilla SAC (shift)", image_pad=4),

@@ -111,8 +111,11 @@ def test_bad_fusion_options_get_clear_errors():
         MIBExtractor(space, fusion="attention")
     with pytest.raises(ValueError, match="multiple of num_heads"):
         MIBExtractor(space, fusion="transformer", token_dim=30, fusion_heads=4)
+    transformer = {"features_extractor_kwargs": {"fusion": "transformer"}}
     with pytest.raises(ValueError, match="fusion='mlp'"):
-        make("curl_sac", TinyMultimodalEnv(), policy_kwargs={"features_extractor_kwargs": {"fusion": "transformer"}})
+        make("curl_sac", TinyMultimodalEnv(), policy_kwargs=transformer)
+    with pytest.raises(ValueError, match="product of experts"):
+        make("mummi_sac", TinyMultimodalEnv(), policy_kwargs=transformer)
 
 
 class HistoryEnv(TinyMultimodalEnv):

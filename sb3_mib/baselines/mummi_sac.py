@@ -13,7 +13,11 @@ On the transitions (o_t, a_t, o_{t+1}) of a minibatch:
         + contrastive_coef * sum_m w_m * InfoNCE( g(s_{t+1}), mu_m(o_{t+1}) )
 
 with g MuMMI's ``z2embed`` and the kernel ``-|| q/|q| - k/|k| ||^2 / temperature`` (MuMMI's "mse" kernel on unit
-codes). SAC reads the posterior's sample in training mode and its mean in eval mode (acting, the target encoder).
+codes). The encoder gives the posterior's sample in training mode and its mean in eval mode. So SAC's updates read
+samples: the critic's and the actor's s_t, and the s' of o_{t+1} from which the TD target draws its next action a'
+(the actor on the online encoder, or on its own copy with ``actor_encoder="sac_ae"``, in training mode). Of SAC's
+terms only the TD target's Q networks read a mean: the target encoder's, kept in eval mode. Acting (rollouts and
+evaluation, policy in eval mode) reads the mean.
 
 What MuMMI's code trains, what is kept, adapted (no recurrent state, bounded codes, sizes, weights, ``kl_coef`` 0.1
 where MuMMI's ``kl_scale`` is 1, with the measurements behind each choice) and dropped (the world model, imagination,
@@ -114,8 +118,9 @@ class JointState(NamedTuple):
 class PoEExtractor(BaseFeaturesExtractor):
     """Per-modality encoders and Gaussian experts, MuMMI's product of experts, and the posterior q(s | o) over it.
 
-    ``forward`` returns the joint state s: a reparameterised sample of the posterior in training mode (what SAC's
-    updates read), its mean in eval mode (acting and the target encoder).
+    ``forward`` returns the joint state s: a reparameterised sample of the posterior in training mode (what every
+    online forward of SAC's update reads, the TD target's next action a' included), its mean in eval mode (acting, and
+    the target encoder, whose s' the TD target's Q networks read).
 
     :param observation_space: a ``spaces.Dict`` holding at least the keys named below
     :param image_keys: keys of uint8 channel-first images
@@ -126,6 +131,7 @@ class PoEExtractor(BaseFeaturesExtractor):
     :param vector_hidden_dim: hidden width of the vector encoders (512)
     :param expert_hidden_dim: hidden width of each expert MLP (1024, as MuMMI's Embed2prob)
     :param posterior_hidden_dim: hidden width of the posterior MLP (200, as MuMMI's RSSM)
+    :param fusion: ``"mlp"`` only (any other gets a ``ValueError``: the product of experts is MuMMI's fusion)
     """
 
     def __init__(
@@ -139,7 +145,14 @@ class PoEExtractor(BaseFeaturesExtractor):
         vector_hidden_dim: int = 512,
         expert_hidden_dim: int = 1024,
         posterior_hidden_dim: int = 200,
+        fusion: str = "mlp",
     ):
+        if fusion != "mlp":
+            raise ValueError(
+                f"MuMMI fuses its sensors by a product of experts, one per sensor's own code; fusion={fusion!r} would mix "
+                "them before any code exists. Leave fusion out (or 'mlp'); the transformer fusion is mib_transformer's "
+                "and locotransformer_sac's."
+            )
         super().__init__(observation_space, state_dim)
         # The per-key encoders and their checks are the concatenation baselines' (their outputs are not concatenated).
         self.codes = ConcatExtractor(observation_space, image_keys, vector_keys, encoder_feature_dim, vector_hidden_dim)

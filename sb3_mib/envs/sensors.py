@@ -10,12 +10,28 @@ key         space                        what it is
 ==========  ===========================  ===============================================================================
 
 Touch: MuJoCo's touch sensor on each foot (walker 2, cheetah 2, Ant 4), which sums the normal forces (N) of the
-foot body's contacts whose normal ray meets its site zone (``sb3_mib.envs.hurdles``; the Ant's own foot sensors).
+foot body's contacts whose point lies in its site zone or whose normal ray meets it (``sb3_mib.envs.hurdles``; the
+Ant's own foot sensors). The zones cover the whole foot: on the walker and the cheetah a capsule on the foot capsule,
+1 cm larger in radius (walker 0.06 m, half-length 0.1 m; cheetah 0.056 m, half-lengths 0.094 m back and 0.07 m
+front), so toe, heel, sole and a hurdle struck by the foot's front all count; on the Ant dm_control's
+``*_ankle_touch`` boxes along each lower leg. MuMMI's (clear-nus/MuMMI) cover less: a flat ellipsoid pad under each
+walker sole, a 0.084 m sphere at each cheetah foot's tip; and its ``mummi.py`` feeds the force linearly, as N / 200.
 The observation is ``log1p(force / 1 N)``, float32: exactly 0 in the air; about 5.0 for each foot of the walker
 standing on both (its 28.5 kg, 280 N, shared), 5.6 for one foot carrying it all, 3.6-4.6 for the cheetah's feet
 (14 kg, 137 N); 5.7-7.4 (300-1700 N) on landing from 0.5 m, and higher for a foot striking a hurdle. A linear scale
 would put a stance at a few percent of an impact; the logarithm keeps both in a range a network reads without
-normalisation, and is 0 exactly when the foot touches nothing. ``np.expm1`` gives the newtons back.
+normalisation, and is 0 exactly when no contact of the foot carries force. ``np.expm1`` gives the newtons back.
+
+The walker's and the cheetah's touch lags one physics substep: MuJoCo computes it (an acceleration-stage sensor) in
+the forward pass at the start of a physics step, before the integration, and dm_control's suite step then refreshes
+positions and contacts at the new state (``mj_step1``) but not the touch. After a step ``physics.data.contact`` thus
+holds the returned state's contacts and ``touch`` the forces of the state one substep earlier: 10 ms on the cheetah
+(one physics step per control step), 2.5 ms on the walker. Over 150 random-action agent steps from ``reset(seed=0)``
+the cheetah's on/off (reading > 0) disagrees with the returned state's foot contacts on 43 and with those one
+substep earlier on none. The Ant's touch is current: its composer env reruns ``mj_forward`` at the returned state
+before it reads its observables. The Ant's proprio already holds contact: its ``sensors_touch`` is dm_control's 9
+touch sensors (torso, 4 leg segments, the 4 feet) as 0/1 flags (reading > 1e-3 N), so on the Ant ``touch`` adds only
+the 4 feet's force magnitudes. ``docs/tasks.md`` has the measurements and MuMMI's sites in full.
 
 Depth: the distance (m) of each pixel's surface from the camera along its optical axis (the z-distance in the
 camera frame, not the length of the ray), mapped linearly to uint8 as ``round(d / DEPTH_METRES_PER_LEVEL)``

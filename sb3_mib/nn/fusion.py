@@ -50,8 +50,9 @@ class _Attention(nn.Module):
         if dim % num_heads:
             raise ValueError(f"token_dim ({dim}) must be a multiple of num_heads ({num_heads})")
         self.num_heads = num_heads
-        # No biases: a key bias shifts every score of a query alike, so softmax cancels it and its gradient is rounding
-        # noise, which Adam would scale up to full-size steps.
+        # No biases in the one fused q/k/v projection (qkv_bias=False, as in many ViTs): a key bias shifts every score
+        # of a query alike, so softmax cancels it and its gradient is rounding noise, which Adam would scale up to
+        # full-size steps; the query's and the value's biases go with it, and the output projection keeps its own.
         self.qkv = nn.Linear(dim, 3 * dim, bias=False)
         self.out = nn.Linear(dim, dim)
 
