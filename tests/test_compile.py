@@ -116,7 +116,12 @@ def test_the_draw_inside_the_graph_compiles_with_eager_numbers():
 FRAMES = {"curl_sac": NoisyImageEnv}
 
 
-@pytest.mark.parametrize("name", [*registered("mib")[1:], *registered("baselines"), "locotransformer_sac"])
+# Non-KL is MIB's graph with another constant (kl_coef=0); LocoTransformer (SAC), a variant and not listed, is Vanilla
+# SAC's step on MIB (transformer)'s fusion: each part of their graphs is compiled here already.
+COMPILED_ALREADY = ("mib_non_kl",)
+
+
+@pytest.mark.parametrize("name", [n for n in (*registered("mib")[1:], *registered("baselines")) if n not in COMPILED_ALREADY])
 def test_each_contender_compiles_to_one_graph_with_eager_numbers(name):
     assert_same_training(name, AOT_EAGER, env=FRAMES.get(name, TinyMultimodalEnv)())
 

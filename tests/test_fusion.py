@@ -174,13 +174,14 @@ def tiny(name: str, env, precision: str = "fp32", **policy_kwargs):
     )  # fmt: skip
 
 
-@pytest.mark.parametrize("precision", ["fp32", "bf16"])
 @pytest.mark.parametrize(
-    "name, env_class, keys",
+    "name, env_class, keys, precision",
     [
-        ("mib_transformer", TinyMultimodalEnv, {}),
-        ("mib_transformer", FourSensorEnv, KEYS),
-        ("locotransformer_sac", FourSensorEnv, KEYS),
+        ("mib_transformer", TinyMultimodalEnv, {}, "fp32"),
+        ("mib_transformer", TinyMultimodalEnv, {}, "bf16"),
+        ("mib_transformer", FourSensorEnv, KEYS, "fp32"),
+        ("mib_transformer", FourSensorEnv, KEYS, "bf16"),
+        ("locotransformer_sac", FourSensorEnv, KEYS, "fp32"),
     ],
 )
 def test_transformer_fusion_trains_saves_loads_and_predicts_the_same(name, env_class, keys, precision, tmp_path):

@@ -443,11 +443,8 @@ def make_env(
         replaces colour pixels only, so without ``"image"`` it changes nothing.
     :param noise_keys: the vector sensors that get the white noise; None: every vector sensor of ``sensors``
         (``proprio`` and ``touch``), so that the robustness tests' white-noise condition covers touch too.
-    :param vector_history: readings of each vector sensor in its observation (1: the paper's, ``(d,)``); T > 1 gives
-        ``(T, d)``, oldest first (a :class:`~sb3_mib.envs.history.VectorHistory` wrapper), one token per step for
-        the transformer fusion.
-    :return: the env (wrapped in ``ProprioNoise`` when ``proprio_noise_std > 0``, then in ``VectorHistory`` when
-        ``vector_history > 1``).
+    :param vector_history: readings per vector sensor (1: the paper's ``(d,)``; T > 1: ``(T, d)``, oldest first).
+    :return: the env, wrapped in ``ProprioNoise`` when ``proprio_noise_std > 0``, then in ``VectorHistory`` (T > 1).
     """
     if task not in TASKS:
         raise ValueError(f"unknown task {task!r}; choose one of {sorted(TASKS)} (or gym.make one of the sb3_mib/... ids)")
