@@ -16,6 +16,7 @@ from conftest import NoisyImageEnv, TinyMultimodalEnv, registered, tiny_policy_k
 from stable_baselines3.common.logger import configure
 
 from sb3_mib import SAC, hardware
+from sb3_mib.envs.history import VectorHistory
 from sb3_mib.registry import make, method_kwargs
 
 LEARNING_STARTS, BATCH = 64, 16
@@ -123,6 +124,12 @@ COMPILED_ALREADY = ("mib_non_kl",)
 
 @pytest.mark.parametrize("name", [n for n in (*registered("mib")[1:], *registered("baselines")) if n not in COMPILED_ALREADY])
 def test_each_contender_compiles_to_one_graph_with_eager_numbers(name):
+    if name == "mib_transformer":  # on four sensors, two of them with a history: every kind of token in one graph
+        from test_fusion import KEYS, FourSensorEnv
+
+        env = VectorHistory(FourSensorEnv(), 2, keys=("proprio", "touch"))
+        assert_same_training(name, AOT_EAGER, env=env, policy_kwargs=KEYS)
+        return
     assert_same_training(name, AOT_EAGER, env=FRAMES.get(name, TinyMultimodalEnv)())
 
 
