@@ -116,14 +116,15 @@ TINY_POLICY_KWARGS = {
         "latent_dim": 8,
         "vector_hidden_dim": 32,
         "fusion_hidden_dim": 32,
-        "token_dim": 16,  # read by the transformer fusion only
+        "token_dim": 16,  # read by the transformer fusion only,
+        "token_grid": 1,  # as the 16-pixel images' 1 x 1 conv maps
     },
 }
 
 # The baselines' tiny networks, by registry name (the concatenation baselines share the first).
 TINY_CONCAT_POLICY_KWARGS = {
     "net_arch": [32, 32],
-    "features_extractor_kwargs": {"encoder_feature_dim": 8, "vector_hidden_dim": 32, "token_dim": 16},
+    "features_extractor_kwargs": {"encoder_feature_dim": 8, "vector_hidden_dim": 32, "token_dim": 16, "token_grid": 1},
 }
 TINY_BASELINE_POLICY_KWARGS = {
     "db_sac": {**TINY_CONCAT_POLICY_KWARGS, "latent_dim": 8, "db_hidden_dim": 32, "projection_dim": 8},

@@ -128,7 +128,8 @@ def test_each_contender_compiles_to_one_graph_with_eager_numbers(name):
         from test_fusion import KEYS, FourSensorEnv
 
         env = VectorHistory(FourSensorEnv(), 2, keys=("proprio", "touch"))
-        assert_same_training(name, AOT_EAGER, env=env, policy_kwargs=KEYS)
+        cells = {**tiny_policy_kwargs(name)["features_extractor_kwargs"], "token_grid": 4}
+        assert_same_training(name, AOT_EAGER, env=env, policy_kwargs={**KEYS, "features_extractor_kwargs": cells})
         return
     assert_same_training(name, AOT_EAGER, env=FRAMES.get(name, TinyMultimodalEnv)())
 

@@ -65,8 +65,7 @@ def test_tokens_one_per_cell_per_vector_and_per_step_of_a_history():
 
 
 def test_each_sensor_reads_the_others_through_attention():
-    """Dropping one sensor's tokens changes what every other sensor's pooled token holds, and j_t; the MLP fusion's
-    per-sensor codes, by contrast, never see another sensor."""
+    """Dropping one sensor's tokens changes what every other sensor's pooled token holds, and j_t."""
     extractor = MIBExtractor(FOUR_SENSORS, fusion="transformer", token_dim=32, **KEYS)
     sensor_codes = codes(extractor, four_sensor_batch())
     mixer = extractor.mixer
@@ -87,7 +86,7 @@ def test_each_sensor_reads_the_others_through_attention():
         mixer(sensor_codes, drop=tuple(mixer.token_slices))
 
 
-def test_the_mlp_fusion_reads_a_history_flattened_and_keeps_its_numbers():
+def test_the_mlp_fusion_reads_a_history_flattened_and_ignores_the_transformer_options():
     flat = MIBExtractor(FOUR_SENSORS, **KEYS)
     assert flat.mixer is None and flat.encoders["touch"][0].in_features == 3 * 2
     assert flat(four_sensor_batch()).shape == (5, 50)
@@ -110,12 +109,16 @@ def test_bad_fusion_options_get_clear_errors():
     with pytest.raises(ValueError, match="fusion must be one of"):
         MIBExtractor(space, fusion="attention")
     with pytest.raises(ValueError, match="multiple of num_heads"):
-        MIBExtractor(space, fusion="transformer", token_dim=30, fusion_heads=4)
-    transformer = {"features_extractor_kwargs": {"fusion": "transformer"}}
+        MIBExtractor(space, fusion="transformer", token_grid=1, token_dim=30, fusion_heads=4)
+    with pytest.raises(ValueError, match="num_heads >= 1"):
+        MIBExtractor(space, fusion="transformer", token_grid=1, fusion_heads=0)
+    with pytest.raises(ValueError, match=r"token_grid=4 needs conv maps of at least 4x4; image 'image' gives 1x1"):
+        MIBExtractor(space, fusion="transformer")  # 16-pixel images
+    transformer = {"features_extractor_kwargs": {"fusion": "transformer", "token_grid": 1}}
     with pytest.raises(ValueError, match="fusion='mlp'"):
         make("curl_sac", TinyMultimodalEnv(), policy_kwargs=transformer)
     with pytest.raises(ValueError, match="product of experts"):
-        make("mummi_sac", TinyMultimodalEnv(), policy_kwargs=transformer)
+        make("mummi_sac", TinyMultimodalEnv(), policy_kwargs={"features_extractor_kwargs": {"fusion": "transformer"}})
 
 
 class HistoryEnv(TinyMultimodalEnv):
@@ -142,32 +145,38 @@ def test_vector_history_keeps_the_last_readings_oldest_first():
         VectorHistory(HistoryEnv(), 0)
     with pytest.raises(ValueError, match="1-D vector sensors"):
         VectorHistory(HistoryEnv(), 2, keys=("image",))
+    with pytest.raises(ValueError, match="no vector sensor 'touch'"):
+        VectorHistory(HistoryEnv(), 2, keys=("touch",))
 
 
 class FourSensorEnv(TinyMultimodalEnv):
-    """The tiny env with a depth image (the goal's distance) and two 'feet' touching when the point is slow."""
+    """The tiny env with 36-pixel images (11 x 11 conv maps, pooled unevenly to 4 x 4 cells), a depth image (the
+    colour's brightest channel) and two 'feet' touching when the point is slow."""
 
     def __init__(self):
-        super().__init__()
+        super().__init__(size=36)
         self.observation_space = spaces.Dict(
             {
                 **self.observation_space.spaces,
-                "depth": spaces.Box(0, 255, (3, 16, 16), np.uint8),
+                "depth": spaces.Box(0, 255, (3, 36, 36), np.uint8),
                 "touch": spaces.Box(0, np.inf, (2,), np.float32),
             }
         )
 
     def _obs(self):
         observation = super()._obs()
-        colour = observation["image"].reshape(3, 3, 16, 16)
+        colour = observation["image"].reshape(3, 3, 36, 36)
         observation["depth"] = colour.max(axis=1)
         observation["touch"] = np.full(2, float(np.abs(self.velocity).sum() < 0.1), np.float32)
         return observation
 
 
-def tiny(name: str, env, precision: str = "fp32", **policy_kwargs):
+def tiny(name: str, env, precision: str = "fp32", grid: int | None = None, **policy_kwargs):
+    """A tiny model of ``name`` on ``env``; ``grid``: the transformer's cells per side (the tiny kwargs': 1)."""
     kwargs = tiny_policy_kwargs(name)
     kwargs.update(policy_kwargs)
+    if grid is not None:
+        kwargs["features_extractor_kwargs"]["token_grid"] = grid
     return make(
         name, env, policy_kwargs=kwargs, buffer_size=300, learning_starts=50, batch_size=16, seed=0,
         initial_burst=False, precision=precision,
@@ -186,13 +195,18 @@ def tiny(name: str, env, precision: str = "fp32", **policy_kwargs):
 )
 def test_transformer_fusion_trains_saves_loads_and_predicts_the_same(name, env_class, keys, precision, tmp_path):
     env = VectorHistory(env_class(), 2, keys=("proprio", "touch") if keys else ("proprio",))
-    model = tiny(name, env, precision, **keys)
+    model = tiny(name, env, precision, grid=4 if keys else None, **keys)
     start = {key: value.clone() for key, value in model.policy.state_dict().items()}
     model.learn(120)
     mixer = model.policy.encoder.mixer
     assert mixer is not None and model._n_updates == 70
-    moved = [key for key, value in model.policy.state_dict().items() if "mixer" in key and not th.equal(value, start[key])]
-    assert any("blocks.1.attention.qkv" in key for key in moved) and any("cell_projections" in key for key in moved)
+    moved = {key for key, value in model.policy.state_dict().items() if not th.equal(value, start[key])}
+    assert "critic.features_extractor.mixer.blocks.1.attention.qkv.weight" in moved
+    if keys:  # real cells: the image path learns, from the convs to the cells' projection
+        assert mixer.num_tokens == 16 + 16 + 2 + 2  # two steps of proprio and of touch
+        for image in ("image", "depth"):
+            assert f"critic.features_extractor.mixer.cell_projections.{image}.weight" in moved
+            assert f"critic.features_extractor.encoders.{image}.convs.0.weight" in moved
     model.save(tmp_path / "model.zip")
     loaded = METHODS[name].algorithm.load(tmp_path / "model.zip", env=env)
     assert loaded.policy.encoder.fusion_kind == "transformer" and loaded.precision == model.precision
@@ -214,7 +228,7 @@ def test_attention_maps_of_a_trained_model_are_drawn(tmp_path):
 
     env_kwargs = {"image_size": 32, "render_quality": "fast", "max_episode_steps": 20}
     env = gym.make("sb3_mib/HurdleWalkerWalk-v0", **env_kwargs)
-    model = tiny("mib_transformer", env)
+    model = tiny("mib_transformer", env, grid=4)
     model.learn(60)
     model.save(tmp_path / "model.zip")
     frames = attention_frames(model, env, [0, 5, 30])  # step 30 lies past the 20-step episode's end
@@ -233,3 +247,9 @@ def test_attention_maps_of_a_trained_model_are_drawn(tmp_path):
     with pytest.raises(SystemExit, match="query sensor 'touch'"):
         plots.main(["attention", str(tmp_path / "model.zip"), "--env", "sb3_mib/HurdleWalkerWalk-v0", *kwargs,
                     "--query", "touch"])  # fmt: skip
+    with pytest.raises(SystemExit, match="query must be a vector sensor"):
+        plots.main(["attention", str(tmp_path / "model.zip"), "--env", "sb3_mib/HurdleWalkerWalk-v0", *kwargs,
+                    "--query", "image"])  # fmt: skip
+    with pytest.raises(SystemExit, match="pass the env options it trained with"):
+        plots.main(["attention", str(tmp_path / "model.zip"), "--env", "sb3_mib/HurdleWalkerWalk-v0",
+                    "--env-kwargs", "image_size:48"])  # fmt: skip

@@ -157,6 +157,7 @@ def test_bf16_loss_trajectories_track_fp32_over_hundreds_of_updates(name):
         trajectories[precision] = {key: th.stack(values).reshape(-1, 50).mean(dim=1) for key, values in metrics.items()}
     for key in ("critic_loss", "info_nce", "kl"):
         fp32, bf16 = trajectories["fp32"][key], trajectories["bf16"][key]
+        assert th.allclose(bf16[:2], fp32[:2], rtol=0.1, atol=0.05), (key, fp32, bf16)  # before any drift
         assert th.allclose(bf16, fp32, rtol=TRAJECTORY_RTOL[name], atol=0.05), (key, fp32, bf16)
     assert trajectories["bf16"]["info_nce"][-1] < trajectories["bf16"]["info_nce"][0]  # it learns
 

@@ -44,7 +44,8 @@ class ConcatExtractor(BaseFeaturesExtractor):
 
     :param observation_space: a ``spaces.Dict`` holding at least the keys named below
     :param image_keys: keys of uint8 channel-first images, each encoded by its own :class:`~sb3_mib.nn.encoders.ConvEncoder`
-    :param vector_keys: keys of 1-D vectors, each encoded by a :class:`~sb3_mib.nn.encoders.VectorEncoder`
+    :param vector_keys: keys of vectors ``(d,)`` or histories ``(T, d)``, each encoded by a
+        :class:`~sb3_mib.nn.encoders.VectorEncoder`
     :param encoder_feature_dim: size of each per-modality code (50); ``features_dim`` is this times the number of keys
     :param vector_hidden_dim: hidden width of the vector encoders (512)
     :param fusion: ``"mlp"`` (the paper's baselines: the codes concatenated, nothing mixes them) or ``"transformer"``

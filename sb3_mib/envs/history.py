@@ -36,10 +36,16 @@ class VectorHistory(gym.ObservationWrapper):
         histories = {}
         for key in self.keys:
             box = space.spaces.get(key)
+            if box is None:
+                raise ValueError(
+                    f"the observation has no vector sensor {key!r} to keep a history of (it has {sorted(space.spaces)}); "
+                    "add one to sensors=, or leave vector_history at 1"
+                )
             if not isinstance(box, spaces.Box) or len(box.shape) != 1:
                 raise ValueError(f"VectorHistory needs 1-D vector sensors; {key!r} is {box}")
             shape = (self.steps, *box.shape)
-            histories[key] = spaces.Box(np.broadcast_to(box.low, shape), np.broadcast_to(box.high, shape), dtype=box.dtype)  # type: ignore[arg-type]
+            low, high = np.broadcast_to(box.low, shape), np.broadcast_to(box.high, shape)
+            histories[key] = spaces.Box(low, high, dtype=box.dtype)  # type: ignore[arg-type]
         self.observation_space = spaces.Dict({**space.spaces, **histories})
         self._histories: dict[str, np.ndarray] = {}
 

@@ -58,11 +58,19 @@ def attention_frames(
 
     encoder = transformer_encoder(model)
     mixer = encoder.mixer
+    if env.observation_space != model.observation_space:
+        raise ValueError(
+            f"the env's observations {env.observation_space} are not the model's {model.observation_space}: "
+            "pass the env options it trained with (--env-kwargs: image_size, sensors, vector_history, ...)"
+        )
     for name, kind in ((image_key, "image"), (query, "query")):
         if name not in mixer.token_slices:
             raise ValueError(f"{kind} sensor {name!r} is not among the fusion's sensors {mixer.sensors}")
-    if image_key not in mixer.cell_projections:
-        raise ValueError(f"{image_key!r} is not an image sensor of the fusion; its images are {tuple(mixer.cell_projections)}")
+    images = tuple(mixer.cell_projections)
+    if image_key not in images:
+        raise ValueError(f"{image_key!r} is not an image sensor of the fusion; its images are {images}")
+    if query in images:
+        raise ValueError(f"the query must be a vector sensor (proprio, touch), not the image {query!r}")
     row, cells = mixer.token_slices[query].stop - 1, mixer.token_slices[image_key]
     wanted, frames = set(steps), []
     observation, _ = env.reset(seed=seed)
@@ -75,7 +83,8 @@ def attention_frames(
                 weights = mixer.attention(codes).mean(dim=0)[0, row]  # mean over layers; the query token's row
             on_cells = weights[cells].cpu().numpy()
             image = np.asarray(observation[image_key])
-            newest = image[-3:].transpose(1, 2, 0) if image.shape[0] % 3 == 0 else image[-1]
+            colour = image_key != "depth" and image.shape[0] % 3 == 0  # depth's frames are one channel each
+            newest = image[-3:].transpose(1, 2, 0) if colour else image[-1]
             share = float(on_cells.sum())
             frames.append(AttentionFrame(step, newest, (on_cells / share).reshape(mixer.grid, mixer.grid), share))
         action, _ = model.predict(observation, deterministic=True)

@@ -39,11 +39,13 @@ class MIBExtractor(BaseFeaturesExtractor):
     :param observation_space: a ``spaces.Dict`` holding at least the keys named below
     :param image_keys: keys of uint8 channel-first images, each encoded by its own :class:`ConvEncoder`;
         ``()`` gives the paper's Non-Img ablation
-    :param vector_keys: keys of 1-D vectors (proprioception, touch, ...), each encoded by a :class:`VectorEncoder`;
+    :param vector_keys: keys of vectors ``(d,)`` or histories ``(T, d)`` (proprioception, touch, ...), each encoded by a
+        :class:`VectorEncoder`;
         ``()`` gives the paper's Non-Prop ablation
     :param features_dim: size of ``j_t`` (50)
     :param latent_dim: size of the bottleneck ``z_t`` (50)
-    :param encoder_feature_dim: size of each per-modality code ``c_t`` (50)
+    :param encoder_feature_dim: size of each per-modality code ``c_t`` (50; unused with the transformer fusion, whose
+        codes are tokens of ``token_dim``)
     :param vector_hidden_dim: hidden width of the vector encoders (512)
     :param fusion_hidden_dim: hidden width of the fusion MLP and the stochastic encoder (1024)
     :param fusion: ``"mlp"`` (the paper's: the codes concatenated into the fusion MLP) or ``"transformer"`` (their

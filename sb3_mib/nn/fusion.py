@@ -13,8 +13,10 @@ number of sensors:
     x <- x + Attention(LN(x));  x <- x + MLP(LN(x))      L pre-norm layers, then a final LN
     out = [mean of sensor 1's tokens, ..., mean of sensor n's tokens]      [B, n * D]
 
-Sizes that fit the CPU budget: D = 64, L = 2, 4 heads, an MLP of 2 D. Under bf16 autocast the projections and
-the two attention matmuls run in bf16; the softmax (its max and its sum), the norms and the output are fp32.
+Sizes that fit the CPU budget: D = 64, L = 2, 4 heads, an MLP of 2 D. The extractors that hold it initialise its
+Linear layers as SAC-AE does all of theirs (orthogonal, zero biases); its embeddings are drawn with std 0.02 (ViT).
+Under bf16 autocast the projections and the two attention matmuls run in bf16; the softmax (its max and its sum),
+the norms and the output are fp32.
 """
 
 from __future__ import annotations
@@ -47,8 +49,8 @@ class _Attention(nn.Module):
 
     def __init__(self, dim: int, num_heads: int):
         super().__init__()
-        if dim % num_heads:
-            raise ValueError(f"token_dim ({dim}) must be a multiple of num_heads ({num_heads})")
+        if num_heads < 1 or dim % num_heads:
+            raise ValueError(f"token_dim ({dim}) must be a multiple of num_heads ({num_heads}), and num_heads >= 1")
         self.num_heads = num_heads
         # No biases in the one fused q/k/v projection (qkv_bias=False, as in many ViTs): a key bias shifts every score
         # of a query alike, so softmax cancels it and its gradient is rounding noise, which Adam would scale up to
@@ -131,7 +133,8 @@ class TransformerFusion(nn.Module):
         self.step_embeddings = nn.ParameterDict(
             {key: nn.Parameter(0.02 * th.randn(steps, token_dim)) for key, steps in vector_steps.items()}
         )
-        self.blocks: list[_Block] = nn.ModuleList(_Block(token_dim, num_heads, mlp_ratio) for _ in range(num_layers))  # type: ignore[assignment]
+        blocks = nn.ModuleList(_Block(token_dim, num_heads, mlp_ratio) for _ in range(num_layers))
+        self.blocks: list[_Block] = blocks  # type: ignore[assignment]
         self.norm = Float32LayerNorm(token_dim)
 
     @classmethod
@@ -144,9 +147,24 @@ class TransformerFusion(nn.Module):
         num_heads: int = 4,
         grid: int = 4,
     ) -> TransformerFusion:
-        """The fusion of ``encoders``' outputs (:func:`~sb3_mib.nn.encoders.modality_encoders` with ``tokens=True``):
-        a history ``(T, d)`` in ``observation_space`` gives that vector key T tokens."""
+        """The fusion of ``encoders``' outputs (:func:`~sb3_mib.nn.encoders.modality_encoders` with ``tokens=True``).
+
+        :param encoders: key -> encoder, image keys' :class:`~sb3_mib.nn.encoders.ConvEncoder` without heads
+        :param observation_space: the space the encoders read; a history ``(T, d)`` gives its vector key T tokens
+        :param token_dim: D
+        :param num_layers: L
+        :param num_heads: attention heads
+        :param grid: G, cells per side; at most each image's conv maps' height and width (a larger grid would repeat
+            cells), else a ``ValueError``
+        """
         image_channels = {key: enc.maps_shape[0] for key, enc in encoders.items() if isinstance(enc, ConvEncoder)}
+        for key, encoder in encoders.items():
+            if isinstance(encoder, ConvEncoder) and grid > min(encoder.maps_shape[1:]):
+                height, width = encoder.maps_shape[1:]
+                raise ValueError(
+                    f"token_grid={grid} needs conv maps of at least {grid}x{grid}; image {key!r} gives {height}x{width}. "
+                    f"Pass token_grid <= {min(height, width)}, or use larger images."
+                )
         vector_steps = {}
         for key in encoders:
             if key not in image_channels:
