@@ -150,7 +150,7 @@ def test_marked_block_runs_on_the_tiny_env(page, block, tmp_path, monkeypatch):
     for budget in re.findall(r"\.learn\(\s*([\d_]+)", block):
         assert int(budget) <= MAX_EXEC_LEARN_STEPS, f"{page}: a block the tests run trains at most 16 steps"
     monkeypatch.chdir(tmp_path)
-    namespace = {"env": TinyMultimodalEnv()}
+    namespace = {"env": TinyMultimodalEnv(size=24)}  # conv maps of 5 x 5: room for the transformer's 4 x 4 cells
     exec(compile(block, page, "exec"), namespace)
 
 
