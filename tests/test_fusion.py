@@ -150,22 +150,22 @@ def test_vector_history_keeps_the_last_readings_oldest_first():
 
 
 class FourSensorEnv(TinyMultimodalEnv):
-    """The tiny env with 36-pixel images (11 x 11 conv maps, pooled unevenly to 4 x 4 cells), a depth image (the
+    """The tiny env with 28-pixel images (7 x 7 conv maps, pooled unevenly to 4 x 4 cells), a depth image (the
     colour's brightest channel) and two 'feet' touching when the point is slow."""
 
     def __init__(self):
-        super().__init__(size=36)
+        super().__init__(size=28)
         self.observation_space = spaces.Dict(
             {
                 **self.observation_space.spaces,
-                "depth": spaces.Box(0, 255, (3, 36, 36), np.uint8),
+                "depth": spaces.Box(0, 255, (3, 28, 28), np.uint8),
                 "touch": spaces.Box(0, np.inf, (2,), np.float32),
             }
         )
 
     def _obs(self):
         observation = super()._obs()
-        colour = observation["image"].reshape(3, 3, 36, 36)
+        colour = observation["image"].reshape(3, 3, 28, 28)
         observation["depth"] = colour.max(axis=1)
         observation["touch"] = np.full(2, float(np.abs(self.velocity).sum() < 0.1), np.float32)
         return observation
@@ -186,8 +186,7 @@ def tiny(name: str, env, precision: str = "fp32", grid: int | None = None, **pol
 @pytest.mark.parametrize(
     "name, env_class, keys, precision",
     [
-        ("mib_transformer", TinyMultimodalEnv, {}, "fp32"),
-        ("mib_transformer", TinyMultimodalEnv, {}, "bf16"),
+        ("mib_transformer", TinyMultimodalEnv, {}, "fp32"),  # two sensors in bf16: test_precision's trajectories
         ("mib_transformer", FourSensorEnv, KEYS, "fp32"),
         ("mib_transformer", FourSensorEnv, KEYS, "bf16"),
         ("locotransformer_sac", FourSensorEnv, KEYS, "fp32"),
