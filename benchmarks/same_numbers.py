@@ -81,6 +81,8 @@ def tiny_policy_kwargs(name: str, actor_encoder: str) -> dict:
         kwargs.update(features_extractor_kwargs={**concat, "latent_dim": 8, "expert_hidden_dim": 32})
     else:
         kwargs.update(features_extractor_kwargs=concat)
+    if "transformer" in name:  # the transformer fusion (issue 26) on the 16-pixel frames' 1 x 1 conv maps
+        kwargs["features_extractor_kwargs"] = {**kwargs["features_extractor_kwargs"], "token_dim": 16, "token_grid": 1}
     return kwargs
 
 

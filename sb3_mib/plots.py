@@ -93,8 +93,8 @@ def attention_main(argv: Sequence[str]) -> Path:
         model = load_for_evaluation(algorithms[args.algo], args.model)
         env = gym.make(args.env, **parse_key_values(args.env_kwargs))
         frames = attention_frames(model, env, args.steps, args.image, args.query, args.seed)
-        where = f"where the {args.query} token looks in the {args.image}"
-        title = f"{args.env}: {where} ({args.model.name}, mean of heads and layers)"
+        what = f"the {args.query} token's attention on the {args.image}'s cells"
+        title = f"{args.env}, {args.model.name}: {what}\n(mean of heads and layers)"
         draw_attention(frames, title, args.output, args.query)
     except (ValueError, FileNotFoundError) as error:
         raise SystemExit(f"sb3_mib.plots attention: error: {error}") from error

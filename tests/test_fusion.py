@@ -153,19 +153,19 @@ class FourSensorEnv(TinyMultimodalEnv):
     """The tiny env with 28-pixel images (7 x 7 conv maps, pooled unevenly to 4 x 4 cells), a depth image (the
     colour's brightest channel) and two 'feet' touching when the point is slow."""
 
-    def __init__(self):
-        super().__init__(size=28)
+    def __init__(self, size: int = 28):
+        super().__init__(size=size)
         self.observation_space = spaces.Dict(
             {
                 **self.observation_space.spaces,
-                "depth": spaces.Box(0, 255, (3, 28, 28), np.uint8),
+                "depth": spaces.Box(0, 255, (3, size, size), np.uint8),
                 "touch": spaces.Box(0, np.inf, (2,), np.float32),
             }
         )
 
     def _obs(self):
         observation = super()._obs()
-        colour = observation["image"].reshape(3, 3, 28, 28)
+        colour = observation["image"].reshape(3, 3, self.size, self.size)
         observation["depth"] = colour.max(axis=1)
         observation["touch"] = np.full(2, float(np.abs(self.velocity).sum() < 0.1), np.float32)
         return observation

@@ -95,7 +95,7 @@ def attention_frames(
 
 
 def draw_attention(frames: Sequence[AttentionFrame], title: str, output: Path, query: str = "proprio") -> Path:
-    """One panel per frame: the image with the attention on its cells laid over it, and the image's share."""
+    """Two rows, a column per frame: the image as the camera saw it, and the attention on its cells laid over it."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -103,19 +103,22 @@ def draw_attention(frames: Sequence[AttentionFrame], title: str, output: Path, q
 
     if not frames:
         raise ValueError("no frames to draw: the episode ended before the first step asked for")
-    fig, axes = plt.subplots(1, len(frames), figsize=(3.2 * len(frames), 3.6), squeeze=False)
+    fig, axes = plt.subplots(2, len(frames), figsize=(2.6 * len(frames) + 1.2, 5.6), squeeze=False)
     top = max(float(frame.cells.max()) for frame in frames)  # one colour scale for every panel
-    for ax, frame in zip(axes[0], frames, strict=True):
+    for column, frame in enumerate(frames):
         height, width = frame.image.shape[:2]
-        ax.imshow(frame.image, cmap="gray" if frame.image.ndim == 2 else None)
-        shown = ax.imshow(
-            frame.cells, cmap="inferno", alpha=0.55, extent=(0, width, height, 0), interpolation="nearest", vmin=0, vmax=top
+        gray = "gray" if frame.image.ndim == 2 else None
+        axes[0, column].imshow(frame.image, cmap=gray, interpolation="nearest")
+        axes[0, column].set_title(f"step {frame.step}", fontsize=9)
+        axes[1, column].imshow(frame.image, cmap=gray, interpolation="nearest")
+        shown = axes[1, column].imshow(
+            frame.cells, cmap="viridis", alpha=0.6, extent=(0, width, height, 0), interpolation="nearest", vmin=0, vmax=top
         )
-        ax.set_title(f"step {frame.step}: {100 * frame.share:.0f}% on the image", fontsize=9)
-        ax.axis("off")
-    label = f"{query}'s attention on each cell (of its attention on the image)"
-    fig.colorbar(shown, ax=axes[0].tolist(), shrink=0.8, label=label)
-    fig.suptitle(title, fontsize=10)
+        axes[1, column].set_title(f"{100 * frame.share:.0f}% on the image", fontsize=9)
+        for ax in axes[:, column]:
+            ax.axis("off")
+    fig.colorbar(shown, ax=axes[1].tolist(), shrink=0.9, label="share per cell")
+    fig.suptitle(title, fontsize=9)
     output.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(output, dpi=120, bbox_inches="tight")
     plt.close(fig)
