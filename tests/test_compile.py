@@ -118,22 +118,22 @@ FRAMES = {"curl_sac": NoisyImageEnv}
 
 
 # Non-KL is MIB's graph with another constant (kl_coef=0); LocoTransformer (SAC), a variant and not listed, is Vanilla
-# SAC's step on MIB (transformer)'s fusion: each part of their graphs is compiled here already.
-COMPILED_ALREADY = ("mib_non_kl",)
+# SAC's step on MIB (transformer)'s fusion; MIB (transformer) has its own four-sensor test below.
+COMPILED_ALREADY = ("mib_non_kl", "mib_transformer")
 
 
 @pytest.mark.parametrize("name", [n for n in (*registered("mib")[1:], *registered("baselines")) if n not in COMPILED_ALREADY])
 def test_each_contender_compiles_to_one_graph_with_eager_numbers(name):
-    if name == "mib_transformer":
-        # Four sensors, two with a history: every kind of token in one graph. On the 16-pixel dots, whose one-cell
-        # maps keep this tolerance; on 28-pixel frames (4 x 4 real cells) compiled convolutions' rounding moved Adam's
-        # moments by 1.6e-5, beyond it.
-        from test_fusion import KEYS, FourSensorEnv
-
-        env = VectorHistory(FourSensorEnv(size=16), 2, keys=("proprio", "touch"))
-        assert_same_training(name, AOT_EAGER, env=env, policy_kwargs=KEYS)
-        return
     assert_same_training(name, AOT_EAGER, env=FRAMES.get(name, TinyMultimodalEnv)())
+
+
+def test_the_transformer_fusion_compiles_on_four_sensors_with_histories():
+    """Every kind of token in one graph. On the 16-pixel dots, whose one-cell maps keep this tolerance; on 28-pixel
+    frames (4 x 4 real cells) compiled convolutions' rounding moved Adam's moments by 1.6e-5, beyond it."""
+    from test_fusion import KEYS, FourSensorEnv
+
+    env = VectorHistory(FourSensorEnv(size=16), 2, keys=("proprio", "touch"))
+    assert_same_training("mib_transformer", AOT_EAGER, env=env, policy_kwargs=KEYS)
 
 
 @pytest.mark.parametrize("name", ["mib", "drq_sac"])

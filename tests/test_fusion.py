@@ -147,6 +147,8 @@ def test_vector_history_keeps_the_last_readings_oldest_first():
         VectorHistory(HistoryEnv(), 2, keys=("image",))
     with pytest.raises(ValueError, match="no vector sensor 'touch'"):
         VectorHistory(HistoryEnv(), 2, keys=("touch",))
+    with pytest.raises(ValueError, match="needs a vector sensor"):
+        VectorHistory(HistoryEnv(), 2, keys=())
 
 
 class FourSensorEnv(TinyMultimodalEnv):

@@ -35,8 +35,8 @@ from stable_baselines3.common.type_aliases import Schedule
 
 from sb3_mib.engine.policies import SharedEncoderPolicy
 from sb3_mib.engine.sac import SharedEncoderSAC
-from sb3_mib.nn.encoders import modality_encoders, sac_ae_weight_init
-from sb3_mib.nn.fusion import TransformerFusion, check_fusion
+from sb3_mib.nn.encoders import sac_ae_weight_init
+from sb3_mib.nn.fusion import TransformerFusion, fused_encoders
 
 
 class ConcatExtractor(BaseFeaturesExtractor):
@@ -70,18 +70,15 @@ class ConcatExtractor(BaseFeaturesExtractor):
         fusion_heads: int = 4,
         token_grid: int = 4,
     ):
-        tokens = check_fusion(fusion) == "transformer"
-        encoders = modality_encoders(
-            observation_space, image_keys, vector_keys, token_dim if tokens else encoder_feature_dim, vector_hidden_dim, tokens
-        )
-        super().__init__(observation_space, (token_dim if tokens else encoder_feature_dim) * len(encoders))
+        encoders, mixer, features_dim = fused_encoders(
+            observation_space, image_keys, vector_keys, fusion, encoder_feature_dim, vector_hidden_dim,
+            token_dim, fusion_layers, fusion_heads, token_grid,
+        )  # fmt: skip
+        super().__init__(observation_space, features_dim)
         self.fusion_kind = fusion
         self.image_keys, self.vector_keys = tuple(image_keys), tuple(vector_keys)
         self.encoders = encoders
-        self.mixer: TransformerFusion | None = None
-        if tokens:
-            layers = {"num_layers": fusion_layers, "num_heads": fusion_heads, "grid": token_grid}
-            self.mixer = TransformerFusion.over(encoders, observation_space, token_dim, **layers)
+        self.mixer: TransformerFusion | None = mixer
         self.apply(sac_ae_weight_init)
 
     def forward(self, observations: dict[str, th.Tensor]) -> th.Tensor:  # type: ignore[override]

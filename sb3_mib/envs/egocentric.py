@@ -495,6 +495,6 @@ def make_env(
     )
     if proprio_noise_std > 0:
         env = ProprioNoise(env, proprio_noise_std, seed=proprio_noise_seed, keys=tuple(noise_keys))
-    if vector_history > 1:  # VectorHistory refuses an env without vector sensors
-        env = VectorHistory(env, vector_history, keys=vector_sensors or ("proprio",))
+    if vector_history > 1:
+        env = VectorHistory(env, vector_history, keys=vector_sensors)
     return env

@@ -33,6 +33,11 @@ class VectorHistory(gym.ObservationWrapper):
         if isinstance(steps, bool) or not isinstance(steps, int | np.integer) or steps < 1:
             raise ValueError(f"vector_history must be an integer >= 1, got {steps!r}")
         self.steps, self.keys = int(steps), tuple(keys)
+        if not self.keys:
+            raise ValueError(
+                f"vector_history needs a vector sensor to keep a history of; the observation has {sorted(space.spaces)}. "
+                "Add proprio or touch to sensors=, or leave vector_history at 1"
+            )
         histories = {}
         for key in self.keys:
             box = space.spaces.get(key)

@@ -24,8 +24,8 @@ from stable_baselines3.common.torch_layers import BaseFeaturesExtractor
 from torch import nn
 from torch.nn import functional as F
 
-from sb3_mib.nn.encoders import modality_encoders, sac_ae_weight_init
-from sb3_mib.nn.fusion import TransformerFusion, check_fusion
+from sb3_mib.nn.encoders import sac_ae_weight_init
+from sb3_mib.nn.fusion import fused_encoders
 
 __all__ = ["MIBExtractor"]
 
@@ -73,19 +73,13 @@ class MIBExtractor(BaseFeaturesExtractor):
         token_grid: int = 4,
     ):
         super().__init__(observation_space, features_dim)
-        self.fusion_kind = check_fusion(fusion)
-        tokens = fusion == "transformer"
-        self.encoders = modality_encoders(
-            observation_space, image_keys, vector_keys, token_dim if tokens else encoder_feature_dim, vector_hidden_dim, tokens
-        )
+        self.fusion_kind = fusion
+        self.encoders, self.mixer, joint_input_dim = fused_encoders(
+            observation_space, image_keys, vector_keys, fusion, encoder_feature_dim, vector_hidden_dim,
+            token_dim, fusion_layers, fusion_heads, token_grid,
+        )  # fmt: skip
         self.image_keys, self.vector_keys = tuple(image_keys), tuple(vector_keys)
         self.latent_dim = latent_dim
-        self.mixer: TransformerFusion | None = None
-        joint_input_dim = encoder_feature_dim * len(self.encoders)
-        if tokens:
-            layers = {"num_layers": fusion_layers, "num_heads": fusion_heads, "grid": token_grid}
-            self.mixer = TransformerFusion.over(self.encoders, observation_space, token_dim, **layers)
-            joint_input_dim = self.mixer.output_dim
         self.fusion = nn.Sequential(
             nn.Linear(joint_input_dim, fusion_hidden_dim), nn.ReLU(), nn.Linear(fusion_hidden_dim, features_dim)
         )

@@ -22,17 +22,17 @@ the norms and the output are fp32.
 from __future__ import annotations
 
 import math
-from collections.abc import Collection, Mapping
+from collections.abc import Collection, Mapping, Sequence
 
 import torch as th
 from gymnasium import spaces
 from torch import nn
 from torch.nn import functional as F
 
-from sb3_mib.nn.encoders import ConvEncoder
+from sb3_mib.nn.encoders import ConvEncoder, modality_encoders
 from sb3_mib.nn.precision import Float32LayerNorm
 
-__all__ = ["FUSIONS", "TransformerFusion", "check_fusion"]
+__all__ = ["FUSIONS", "TransformerFusion", "check_fusion", "fused_encoders"]
 
 FUSIONS = ("mlp", "transformer")
 
@@ -42,6 +42,31 @@ def check_fusion(fusion: str) -> str:
     if fusion not in FUSIONS:
         raise ValueError(f"fusion must be one of {FUSIONS} ('mlp': the paper's fusion MLP), got {fusion!r}")
     return fusion
+
+
+def fused_encoders(
+    observation_space: spaces.Dict,
+    image_keys: Sequence[str],
+    vector_keys: Sequence[str],
+    fusion: str,
+    code_dim: int,
+    vector_hidden_dim: int,
+    token_dim: int,
+    num_layers: int,
+    num_heads: int,
+    grid: int,
+) -> tuple[nn.ModuleDict, TransformerFusion | None, int]:
+    """What MIB's and the baselines' extractors build for ``fusion``: the per-key encoders (codes of ``code_dim``,
+    or the tokens' encoders), the :class:`TransformerFusion` over them (None for ``"mlp"``), and the size of the
+    concatenated codes or pooled tokens."""
+    tokens = check_fusion(fusion) == "transformer"
+    encoders = modality_encoders(
+        observation_space, image_keys, vector_keys, token_dim if tokens else code_dim, vector_hidden_dim, tokens
+    )
+    if not tokens:
+        return encoders, None, code_dim * len(encoders)
+    mixer = TransformerFusion.over(encoders, observation_space, token_dim, num_layers, num_heads, grid)
+    return encoders, mixer, mixer.output_dim
 
 
 class _Attention(nn.Module):
