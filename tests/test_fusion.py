@@ -254,3 +254,21 @@ def test_attention_maps_of_a_trained_model_are_drawn(tmp_path):
     with pytest.raises(SystemExit, match="pass the env options it trained with"):
         plots.main(["attention", str(tmp_path / "model.zip"), "--env", "sb3_mib/HurdleWalkerWalk-v0",
                     "--env-kwargs", "image_size:48"])  # fmt: skip
+
+
+@pytest.mark.parametrize("name", ["drq_sac", "db_sac"])
+def test_the_other_concatenation_baselines_take_the_transformer_fusion(name, tmp_path):
+    """DrQ's shifted images and DB's dynamics model read the transformer's s_t as they read the MLP's: both train
+    with ``fusion="transformer"`` through rl-zoo3's option, their attention learns, and save/load keeps the fusion."""
+    kwargs = tiny_policy_kwargs(name)
+    kwargs["features_extractor_kwargs"]["fusion"] = "transformer"
+    model = make(name, TinyMultimodalEnv(), policy_kwargs=kwargs, buffer_size=300, learning_starts=50, batch_size=16,
+                 seed=0, initial_burst=False)  # fmt: skip
+    start = model.policy.critic.features_extractor.mixer.blocks[0].attention.qkv.weight.clone()
+    model.learn(100)
+    assert model._n_updates == 50 and model.policy.encoder.fusion_kind == "transformer"
+    assert not th.equal(model.policy.critic.features_extractor.mixer.blocks[0].attention.qkv.weight, start)
+    model.save(tmp_path / "model.zip")
+    loaded = METHODS[name].algorithm.load(tmp_path / "model.zip", env=TinyMultimodalEnv())
+    for (key, a), b in zip(model.policy.state_dict().items(), loaded.policy.state_dict().values(), strict=True):
+        assert th.equal(a, b), key
