@@ -104,11 +104,13 @@ def test_inductor_step_matches_eager_for_mib():
     assert_same_training("mib", {"fullgraph": True})
 
 
-def test_the_draw_inside_the_graph_compiles_with_eager_numbers():
+def test_the_draw_inside_the_graph_and_the_actors_own_encoder_compile_with_eager_numbers():
     """The device buffer's draw and gather inside the step's graph (the GPU's path), captured by Dynamo and AOTAutograd;
     inductor's code for it is checked by tests/test_cuda.py, which benchmarks/gpu_check.py runs on a GPU when one is lent
-    (none has been yet). Inductor's CPU code for it cost this suite 187 s on a 2-core Xeon Skylake, cold."""
-    assert_same_training("mib", AOT_EAGER, replay_buffer_kwargs={"storage": "device"})
+    (none has been yet). Inductor's CPU code for it cost this suite 187 s on a 2-core Xeon Skylake, cold. The actor
+    reads its own encoder here (SAC-AE's variant): the two are independent, and one capture of MIB checks both."""
+    policy_kwargs = {"actor_encoder": "sac_ae"}
+    assert_same_training("mib", AOT_EAGER, replay_buffer_kwargs={"storage": "device"}, policy_kwargs=policy_kwargs)
 
 
 # CURL on noise frames: on the tiny env's one-pixel dots its two views often give constant image codes, whose
@@ -129,21 +131,29 @@ def test_each_contender_compiles_to_one_graph_with_eager_numbers(name):
 
 def test_the_transformer_fusion_compiles_on_four_sensors_with_histories():
     """Every kind of token in one graph. On the 16-pixel dots, whose one-cell maps keep this tolerance; on 28-pixel
-    frames (4 x 4 real cells) compiled convolutions' rounding moved Adam's moments by 1.6e-5, beyond it."""
+    frames (4 x 4 real cells) compiled convolutions' rounding moved Adam's moments by 1.6e-5, beyond it. One layer:
+    Dynamo unrolls the layers, each the same code, so a second one would only double the capture's time."""
     from test_fusion import KEYS, FourSensorEnv
 
     env = VectorHistory(FourSensorEnv(size=16), 2, keys=("proprio", "touch"))
-    assert_same_training("mib_transformer", AOT_EAGER, env=env, policy_kwargs=KEYS)
+    extractor = {**tiny_policy_kwargs("mib_transformer")["features_extractor_kwargs"], "fusion_layers": 1}
+    policy_kwargs = {**KEYS, "features_extractor_kwargs": extractor}
+    assert_same_training("mib_transformer", AOT_EAGER, env=env, policy_kwargs=policy_kwargs)
 
 
-@pytest.mark.parametrize("name", ["mib", "drq_sac"])
-def test_the_actors_own_encoder_compiles_too(name):
-    assert_same_training(name, AOT_EAGER, policy_kwargs={"actor_encoder": "sac_ae"})
+def test_the_actors_own_encoder_compiles_too_on_a_concatenation_baseline():
+    """MIB's is checked with the device draw, above."""
+    assert_same_training("drq_sac", AOT_EAGER, policy_kwargs={"actor_encoder": "sac_ae"})
 
 
 def test_a_loaded_model_compiles_its_step_again_and_trains_as_eager(tmp_path):
+    """A model saved with compile=... holds its compiled step and functional Adam states; a loaded one compiles its
+    own. The saved model trains under the "force_eager" stance: the compiled model's path and state, without a
+    compile that only the loaded model's numbers check."""
     model = build("mib", AOT_EAGER)
-    train(model)
+    with th.compiler.set_stance("force_eager"):
+        model.train(6, BATCH)
+    assert model._compiled_update is not None and model._compiled_adams
     model.save(tmp_path / "compiled.zip")
     algorithm, _ = method_kwargs("mib")
     eager = algorithm.load(tmp_path / "compiled.zip", env=TinyMultimodalEnv())

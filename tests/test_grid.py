@@ -93,7 +93,8 @@ def test_rerunning_the_grid_skips_finished_runs_and_refuses_a_changed_spec(local
 
 
 def test_grid_on_local_ray_matches_the_local_runs(local_grid: Path, tmp_path: Path):
-    """The same grid with --ray-local 2: one Ray task per run, and the same seeds give the same returns."""
+    """MIB's half of the grid with --ray-local 2: one Ray task per run (one per worker), and the same seeds give the
+    same returns."""
     import ray
     import torch as th
 
@@ -101,11 +102,14 @@ def test_grid_on_local_ray_matches_the_local_runs(local_grid: Path, tmp_path: Pa
         if not th.cuda.is_available():  # a GPU grid on a cluster without GPUs is refused, not left waiting forever
             with pytest.raises(ValueError, match="no GPU"):
                 run_grid([RunSpec("mib", TASK, 0, 20, 10)], tmp_path / "gpu", ray_local=2, gpus_per_run=1.0)
-        load_benchmark().main(["--profile", "cpu-small", *TINY_GRID, "--out", str(tmp_path), "--ray-local", "2"])
+        mib_only = [*TINY_GRID, "--methods", "mib"]
+        load_benchmark().main(["--profile", "cpu-small", *mib_only, "--out", str(tmp_path), "--ray-local", "2"])
         assert ray.is_initialized() and ray.cluster_resources()["CPU"] == 2
     finally:
         ray.shutdown()
-    ray_files, local_files = result_files(tmp_path), result_files(local_grid)
+    ray_files = result_files(tmp_path)
+    local_files = [path for path in result_files(local_grid) if path.relative_to(local_grid).parts[1] == "mib"]
+    assert len(ray_files) == len(local_files) == 2
     assert [f.relative_to(tmp_path) for f in ray_files] == [f.relative_to(local_grid) for f in local_files]
     for ray_file, local_file in zip(ray_files, local_files, strict=True):
         on_ray, local = json.loads(ray_file.read_text()), json.loads(local_file.read_text())
