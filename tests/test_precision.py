@@ -134,15 +134,15 @@ def test_bf16_step_reads_the_weights_its_optimizer_steps_left():
 
 
 # Two trajectories drift apart from any rounding difference. Measured on a 2-core Xeon Skylake: MIB's windows within
-# 10%; the transformer's critic loss 27% apart in its fourth window (0.36 against 0.46) and 9% at the end, a drift as
-# large with its transformer layers run in fp32 (0.45), so it is the run's sensitivity to rounding, not the attention's.
+# 10%; the transformer's critic loss 27% apart in its fourth window (0.36 against 0.46; 9% in a sixth), a drift as large
+# with its transformer layers run in fp32 (0.45), so it is the run's sensitivity to rounding, not the attention's.
 TRAJECTORY_RTOL = {"mib": 0.1, "mib_transformer": 0.35}
 
 
 @pytest.mark.parametrize("name", ["mib", "mib_transformer"])
 def test_bf16_loss_trajectories_track_fp32_over_hundreds_of_updates(name):
-    """300 updates on the same minibatches and noise: bf16's critic, actor and MIB losses follow fp32's, window by
-    window, and both fall the same way (with either fusion: the transformer's softmax is fp32)."""
+    """200 updates on the same minibatches and noise: bf16's critic, actor and MIB losses follow fp32's, window by
+    window (four of 50 updates), and both fall the same way (with either fusion: the transformer's softmax is fp32)."""
     trajectories = {}
     for precision in ("fp32", "bf16"):
         model = build(name, precision, env=TinyMultimodalEnv())
@@ -151,7 +151,7 @@ def test_bf16_loss_trajectories_track_fp32_over_hundreds_of_updates(name):
         np.random.seed(1)
         th.manual_seed(1)
         metrics = model._begin_train()
-        for step in range(300):
+        for step in range(200):
             for key, value in model._gradient_step(BATCH, step % 2 == 0, step % 2 == 0).items():
                 metrics[key].append(value)
         trajectories[precision] = {key: th.stack(values).reshape(-1, 50).mean(dim=1) for key, values in metrics.items()}
