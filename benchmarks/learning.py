@@ -225,6 +225,11 @@ def build_parser() -> argparse.ArgumentParser:
     ray.add_argument("--ray-local", type=int, metavar="N", help="start a local Ray with N CPUs and run there")
     parser.add_argument("--cpus-per-run", type=float, default=1.0, help="CPUs Ray reserves per run (1)")
     parser.add_argument(
+        "--threads", type=int, metavar="N",
+        help="torch threads of the runs in this process (default: torch's, OMP_NUM_THREADS or one per core); give 1 "
+        "when two grids share the cores, or their threads oversubscribe them (Ray's runs take --cpus-per-run)",
+    )  # fmt: skip
+    parser.add_argument(
         "--gpus-per-run",
         type=float,
         help="GPUs Ray reserves per run (the profile's: paper 1, cpu-small 0; 0 with --device cpu)",
@@ -302,6 +307,12 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
     :return: the summary written to ``summary.json``
     """
     args = build_parser().parse_args(argv)
+    if args.threads is not None:
+        if args.threads < 1:
+            raise SystemExit(f"--threads must be >= 1, got {args.threads}")
+        import torch as th
+
+        th.set_num_threads(args.threads)
     profile = PROFILES[args.profile]
     methods, tasks = tuple(args.methods or profile.methods), tuple(args.tasks or profile.tasks)
     specs = grid_specs(

@@ -92,6 +92,21 @@ def test_rerunning_the_grid_skips_finished_runs_and_refuses_a_changed_spec(local
         load_benchmark().main(["--profile", "cpu-small", *TINY_GRID, "--eval-episodes", "1", "--out", str(local_grid)])
 
 
+def test_the_grid_sets_its_torch_threads_when_told(local_grid: Path):
+    """``--threads 1``: two grids on one machine without OMP_NUM_THREADS in their environment do not oversubscribe."""
+    import torch as th
+
+    threads = th.get_num_threads()
+    th.set_num_threads(2)
+    try:
+        load_benchmark().main(["--profile", "cpu-small", *TINY_GRID, "--threads", "1", "--out", str(local_grid)])
+        assert th.get_num_threads() == 1
+    finally:
+        th.set_num_threads(threads)
+    with pytest.raises(SystemExit, match="--threads must be >= 1"):
+        load_benchmark().main(["--profile", "cpu-small", *TINY_GRID, "--threads", "0", "--out", str(local_grid)])
+
+
 def test_grid_on_local_ray_matches_the_local_runs(local_grid: Path, tmp_path: Path):
     """MIB's half of the grid with --ray-local 2: one Ray task per run (one per worker), and the same seeds give the
     same returns."""
