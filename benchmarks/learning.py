@@ -278,6 +278,11 @@ def build_parser() -> argparse.ArgumentParser:
     )
     parser.add_argument("--overwrite", action="store_true", help="rerun runs whose result is already written")
     parser.add_argument(
+        "--report-only", action="store_true",
+        help="train nothing: write the reports of the runs of this grid already in per_run/ (a grid in progress, "
+        "or one whose streams each reported on their own runs)",
+    )  # fmt: skip
+    parser.add_argument(
         "--checkpoints",
         action=argparse.BooleanOptionalAction,
         help="per-run checkpoints after every evaluation, for resuming (default: on, off with --ray-address)",
@@ -432,6 +437,15 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
     if gpus_per_run is None:
         gpus_per_run = 0.0 if args.device == "cpu" else profile.gpus_per_run
     out = args.out or Path(__file__).parent / "results" / f"learning_{args.profile}"
+    if args.report_only:
+        if args.overwrite:
+            raise SystemExit("--report-only trains nothing, so it cannot --overwrite")
+        finished = [spec for spec in specs if (out / spec.relative_path).is_file()]
+        if not finished:
+            raise SystemExit(f"--report-only: none of these {len(specs)} runs is finished in {out / 'per_run'}")
+        print(f"--report-only: {len(finished)} of {len(specs)} runs finished in {out}; reporting on those")
+        specs = finished
+        methods = tuple(method for method in methods if any(spec.method == method for spec in specs))
     zero_shot = zero_shot_settings(profile, args)
     results = run_grid(
         specs, out, args.ray_address, args.ray_local, args.cpus_per_run,

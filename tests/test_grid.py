@@ -202,6 +202,34 @@ def test_resumed_grids_reuse_zero_shot_results_and_evaluate_missing_ones_without
         load_benchmark().main(["--profile", "cpu-small", *TINY_GRID, "--out", str(tmp_path)])
 
 
+def test_report_only_reports_the_finished_runs_and_trains_nothing(local_grid: Path, tmp_path: Path, monkeypatch, capsys):
+    """A grid in progress: its streams each reported on their own runs, and --report-only reports on all of them."""
+    shutil.copytree(local_grid, tmp_path, dirs_exist_ok=True)
+    for seed in (0, 1):  # Vanilla SAC not yet run, MIB's seed 1 still in flight
+        (tmp_path / f"per_run/vanilla_sac/sb3_mib-HurdleWalkerWalk-v0/seed_{seed}.json").unlink()
+    (tmp_path / "per_run/mib/sb3_mib-HurdleWalkerWalk-v0/seed_1.json").unlink()
+    (tmp_path / "table.md").unlink()
+
+    def no_training(*args, **kwargs):
+        raise AssertionError("--report-only trained a run")
+
+    monkeypatch.setattr(grid, "run_one", no_training)
+    monkeypatch.setattr(grid, "zero_shot_returns", no_training)
+    load_benchmark().main(["--profile", "cpu-small", *TINY_GRID, "--report-only", "--out", str(tmp_path)])
+    assert "1 of 4 runs finished" in capsys.readouterr().out
+    assert len(result_files(tmp_path)) == 1
+    report = (tmp_path / "table.md").read_text()
+    assert "| task | MIB | random policy |" in report and "Vanilla SAC" not in report  # a method without runs is left out
+    assert json.loads((tmp_path / "summary.json").read_text())["final_returns"].keys() == {
+        "per_run/mib/sb3_mib-HurdleWalkerWalk-v0/seed_0.json"
+    }
+    (tmp_path / "per_run/mib/sb3_mib-HurdleWalkerWalk-v0/seed_0.json").unlink()
+    with pytest.raises(SystemExit, match="none of these 4 runs is finished"):
+        load_benchmark().main(["--profile", "cpu-small", *TINY_GRID, "--report-only", "--out", str(tmp_path)])
+    with pytest.raises(SystemExit, match="cannot --overwrite"):
+        load_benchmark().main(["--profile", "cpu-small", *TINY_GRID, "--report-only", "--overwrite", "--out", str(tmp_path)])
+
+
 def zero_shot_result(method: str, seed: int, scores: dict[str, float]) -> dict:
     result = fake_result(method, TASK, seed, [scores["clean"]] * 2)
     result["zero_shot"] = {
