@@ -342,7 +342,8 @@ def robustness_reports(
         summary = robustness_summary(results, columns, conditions)
         table = robustness_table(summary, conditions)
         (out / f"{name}.md").write_text(f"# {title}\n\n{about} Noise column: {noise}.\n\n{table}\n{figures.get(name, '')}")
-        (out / f"{name}.json").write_text(json.dumps({"zero_shot": zero_shot.key(), "summary": summary}, indent=1))
+        where = {"machine": machine(), "run_cpus": run_cpus(results)}  # the writer's CPU, and the runs' own
+        (out / f"{name}.json").write_text(json.dumps({"zero_shot": zero_shot.key(), "summary": summary, **where}, indent=1))
         written[name] = summary
     return written
 
@@ -502,6 +503,8 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
                           for r in results},
         "random_policy_returns": random_returns,
         "zero_shot": zero_shot.key() if zero_shot else None,
+        "machine": machine(),
+        "run_cpus": run_cpus(results),
     }  # fmt: skip
     (out / "summary.json").write_text(json.dumps(summary, indent=1))
     print(report)

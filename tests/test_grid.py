@@ -88,6 +88,9 @@ def test_local_grid_writes_runs_tables_and_curves(local_grid: Path):
     assert (local_grid / "curves_HurdleWalkerWalk-v0.png").stat().st_size > 10_000
     summary = json.loads((local_grid / "summary.json").read_text())
     assert len(summary["final_returns"]) == 4 and len(summary["random_policy_returns"][TASK]) == 2
+    robustness = json.loads((local_grid / "robustness.json").read_text())
+    for written in (summary, robustness):  # every results file names the CPU that wrote it and the runs' CPUs
+        assert written["machine"] == load_benchmark().machine() and written["run_cpus"]
     comparison = (local_grid / "comparison.md").read_text()
     assert "| HurdleWalkerWalk-v0 | Vanilla SAC |" in comparison and "| seed 0 | seed 1 |" in comparison
     for figure in ("iqm_curves", "profiles"):
