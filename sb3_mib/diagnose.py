@@ -20,6 +20,13 @@ the method, the task, the env options and holds the signals. Any other model nee
 
 Models sharing a label (by default, a grid run's method) are summarised together: mean ± s.e. across them. Writes
 ``diagnose.md``, ``diagnose.json``, ``compression.png`` and, where signals exist, ``signals.png`` into ``-o``.
+
+``--merge`` reports earlier diagnoses with (or instead of) new ones: a grid that spans sessions or machines is
+diagnosed run by run as each finishes, its models need not be kept, and the report of all of them is written later::
+
+    python -m sb3_mib.diagnose --merge diagnose_seed0/diagnose.json diagnose_seed2/diagnose.json -o diagnose
+
+Each model's record names the machine that measured it.
 """
 
 from __future__ import annotations
@@ -43,7 +50,10 @@ from sb3_mib.experiments.tables import format_number, markdown
 def build_parser() -> argparse.ArgumentParser:
     """The command line."""
     parser = argparse.ArgumentParser(prog="python -m sb3_mib.diagnose", description=__doc__.split("\n\n")[0])
-    parser.add_argument("models", nargs="+", type=Path, help="saved models (.zip)")
+    parser.add_argument("models", nargs="*", type=Path, help="saved models (.zip)")
+    parser.add_argument(
+        "--merge", nargs="+", type=Path, default=[], help="earlier diagnose.json files whose models join the report"
+    )
     parser.add_argument("--labels", nargs="+", help="one label per model (default: the grid run's method, or the file)")
     parser.add_argument("--env", help="env id (default: the grid run's task)")
     parser.add_argument("--env-kwargs", nargs="+", default=None, help="the models' env options, rl-zoo3 syntax")
@@ -140,6 +150,53 @@ def diagnose_model(model_path: Path, args: argparse.Namespace, signals: Path | N
     return found
 
 
+def merged(
+    paths: Sequence[Path],
+) -> tuple[list[dict[str, Any]], list[str], list[dict[str, float]] | None, list[str]]:
+    """The diagnoses, labels, random-policy episodes and commands held by earlier ``diagnose.json`` files, in order.
+
+    A record from before models named their machine takes its file's.
+
+    :raises FileNotFoundError: for a path that holds no file
+    :raises ValueError: for a file that is not a diagnose.json
+    """
+    diagnoses: list[dict[str, Any]] = []
+    labels: list[str] = []
+    random: list[dict[str, float]] | None = None
+    commands: list[str] = []
+    for path in paths:
+        if not path.is_file():
+            raise FileNotFoundError(f"--merge {path}: no such file (pass the diagnose.json of an earlier run)")
+        written = json.loads(path.read_text())
+        if not isinstance(written, dict) or not {"labels", "models"} <= set(written):
+            raise ValueError(f"--merge {path}: not a diagnose.json (it has no 'labels' and 'models')")
+        for diagnosis in written["models"]:
+            diagnoses.append({"machine": written.get("machine", "not recorded"), **diagnosis})
+        labels += written["labels"]
+        random = random or written.get("random_progress")
+        commands += [*written.get("sources", []), written.get("command", str(path))]
+    return diagnoses, labels, random, list(dict.fromkeys(commands))
+
+
+def check_comparable(diagnoses: Sequence[dict[str, Any]]) -> None:
+    """Refuse a report of diagnoses measured under different perturbations (their tables would not line up).
+
+    :raises ValueError: naming the two models that differ
+    """
+    first = diagnoses[0]
+    for other in diagnoses[1:]:
+        if list(other["compression"]) != list(first["compression"]):
+            raise ValueError(
+                f"{other['model']} was measured under {list(other['compression'])}, {first['model']} under "
+                f"{list(first['compression'])}: diagnose both with the same --noise-stds and background"
+            )
+        if other["states"] != first["states"]:
+            raise ValueError(
+                f"{other['model']} was measured on {other['states']} states, {first['model']} on {first['states']}: "
+                "diagnose both with the same --states"
+            )
+
+
 def by_label(diagnoses: Sequence[dict[str, Any]], labels: Sequence[str]) -> dict[str, list[dict[str, Any]]]:
     """Label -> its models' diagnoses, in the order the labels first appear."""
     grouped: dict[str, list[dict[str, Any]]] = {}
@@ -172,9 +229,16 @@ PROGRESS = ("return", "distance", "hurdles")
 
 
 def report(
-    grouped: dict[str, list[dict[str, Any]]], command: str, machine: str, random: list[dict[str, float]] | None = None
+    grouped: dict[str, list[dict[str, Any]]],
+    command: str,
+    machine: str,
+    random: list[dict[str, float]] | None = None,
+    sources: Sequence[str] = (),
 ) -> str:
-    """diagnose.md: the compression table, the reliance table, each cell mean ± s.e. across a label's models."""
+    """diagnose.md: the compression table, the reliance table, each cell mean ± s.e. across a label's models.
+
+    :param sources: the commands that measured merged diagnoses (``--merge``), listed under the command
+    """
     first = next(iter(grouped.values()))[0]
     perturbations = list(first["compression"])
     rows = []
@@ -206,9 +270,11 @@ def report(
         rows.append(row)
     reliance = markdown(header, rows)
     return (
-        f"# Mechanism diagnostics\n\nProduced by `{command}` (on {machine}) on {first['states']} held-out states per "
+        f"# Mechanism diagnostics\n\nProduced by `{command}` (measured on {machine}) on {first['states']} held-out states per "
         "model (a rollout of the model itself, deterministic actions). Cells are mean ± s.e. across a method's models.\n\n"
-        "## Compression\n\nHow far each perturbation moves the representation of a state, in units of the mean "
+        + "".join(f"- merged from `{source}`\n" for source in sources)
+        + ("\n" if sources else "")
+        + "## Compression\n\nHow far each perturbation moves the representation of a state, in units of the mean "
         "distance of the states' representations from their centroid (0: the perturbation is ignored). `j` is what "
         "the actor and critic read (MIB's j_t, a baseline's concatenated codes), `z` MIB's bottleneck mean.\n\n"
         f"{compression}\n\n## Modality reliance\n\nEach sensor blanked (zeros): the mean |change| of Q at the clean "
@@ -289,36 +355,38 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
     :return: what diagnose.json holds: ``models`` (each model's numbers) and ``summary`` (label -> the estimates)
     """
     args = build_parser().parse_args(argv)
+    if not args.models and not args.merge:
+        raise SystemExit("nothing to diagnose: pass saved models (.zip) or --merge earlier diagnose.json files")
     if args.labels is not None and len(args.labels) != len(args.models):
         raise SystemExit(f"--labels gives {len(args.labels)} labels for {len(args.models)} models")
     if args.signals is not None and len(args.signals) != len(args.models):
         raise SystemExit(f"--signals gives {len(args.signals)} files for {len(args.models)} models")
     if args.states < 2:
         raise SystemExit(f"--states must be at least 2 (the spread is measured across states), got {args.states}")
+    from sb3_mib import hardware
     from sb3_mib.experiments.tables import method_label
 
-    diagnoses, labels = [], []
+    model = hardware.cpu_model_id() or "model not reported"
+    here = f"{hardware.describe('cpu')}, {model}, {hardware.torch_threads()} torch threads"
+    diagnoses, labels, random, sources = merged(args.merge)
     for i, model in enumerate(args.models):
-        diagnosis = diagnose_model(model, args, args.signals[i] if args.signals else None)
+        diagnosis = {**diagnose_model(model, args, args.signals[i] if args.signals else None), "machine": here}
         result = grid_result(model)
         labels.append(args.labels[i] if args.labels else method_label(result["spec"]["method"]) if result else model.stem)
         diagnoses.append(diagnosis)
         print(f"{model}: compression {diagnosis['compression']}, Q change {diagnosis['q_reliance']}", flush=True)
+    check_comparable(diagnoses)
     grouped = by_label(diagnoses, labels)
-    random = None
     measured = [d for d in diagnoses if "progress" in d]
-    if measured:
+    if measured and random is None:
         from sb3_mib.experiments import mechanism
 
         first = measured[0]
         random = mechanism.hurdle_progress("random", first["env"], first["env_kwargs"], args.progress_episodes, args.seed)
     args.output.mkdir(parents=True, exist_ok=True)
     command = " ".join(["python -m sb3_mib.diagnose", *(sys.argv[1:] if argv is None else argv)])
-    from sb3_mib import hardware
-
-    model = hardware.cpu_model_id() or "model not reported"
-    machine = f"{hardware.describe('cpu')}, {model}, {hardware.torch_threads()} torch threads"
-    (args.output / "diagnose.md").write_text(report(grouped, command, machine, random))
+    machine = "; ".join(dict.fromkeys(d["machine"] for d in diagnoses))
+    (args.output / "diagnose.md").write_text(report(grouped, command, machine, random, sources))
     plot_compression(grouped, args.output / "compression.png")
     plot_signals(grouped, args.output / "signals.png")
     summary = {
@@ -335,6 +403,7 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
         "models": diagnoses,
         "summary": summary,
         "random_progress": random,
+        "sources": sources,
     }
     (args.output / "diagnose.json").write_text(json.dumps(written, indent=1))
     print((args.output / "diagnose.md").read_text())

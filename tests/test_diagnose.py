@@ -137,6 +137,43 @@ def test_the_command_reports_grid_models_by_method(models: dict[str, Path], tmp_
         diagnose.main([str(other), "-o", str(out)])
 
 
+def test_merge_reports_earlier_diagnoses_with_new_ones(models: dict[str, Path], tmp_path: Path):
+    from sb3_mib import diagnose
+
+    quick = ["--states", "16", "--episodes", "0", "--progress-episodes", "0", "--noise-stds", "0.1"]
+    first = diagnose.main([str(models["mib"]), *quick, "-o", str(tmp_path / "a")])
+    # The merge diagnoses Vanilla SAC now and takes MIB's numbers from the first file, unchanged.
+    written = diagnose.main([str(models["vanilla_sac"]), "--merge", str(tmp_path / "a" / "diagnose.json"), *quick,
+                             "-o", str(tmp_path / "b")])  # fmt: skip
+    assert written["labels"] == ["MIB", "Vanilla SAC"]
+    assert written["models"][0]["compression"] == first["models"][0]["compression"]
+    assert written["sources"] == [first["command"]]
+    report = (tmp_path / "b" / "diagnose.md").read_text()
+    assert f"- merged from `{first['command']}`" in report and "| Vanilla SAC | 1 | j |" in report
+    # Merging that report with the first again: two MIB models, summarised together.
+    again = diagnose.main(["--merge", str(tmp_path / "b" / "diagnose.json"), str(tmp_path / "a" / "diagnose.json"),
+                           "-o", str(tmp_path / "c")])  # fmt: skip
+    assert again["labels"] == ["MIB", "Vanilla SAC", "MIB"] and again["summary"]["MIB"]["white_noise_0.1"]["z"]["n"] == 2
+    assert "| MIB | 2 | z |" in (tmp_path / "c" / "diagnose.md").read_text()
+    assert all(d["machine"] == first["machine"] for d in again["models"])
+    # A record from before models named their machine takes its file's.
+    old = json.loads((tmp_path / "a" / "diagnose.json").read_text())
+    old["machine"] = "an older CPU"
+    for d in old["models"]:
+        del d["machine"]
+    (tmp_path / "old.json").write_text(json.dumps(old))
+    assert diagnose.merged([tmp_path / "old.json"])[0][0]["machine"] == "an older CPU"
+    with pytest.raises(ValueError, match="same --noise-stds"):
+        diagnose.main([str(models["mib"]), "--states", "16", "--episodes", "0", "--progress-episodes", "0",
+                       "--merge", str(tmp_path / "a" / "diagnose.json"), "-o", str(tmp_path / "d")])  # fmt: skip
+    with pytest.raises(FileNotFoundError, match="no such file"):
+        diagnose.main(["--merge", str(tmp_path / "missing.json"), "-o", str(tmp_path / "e")])
+    with pytest.raises(ValueError, match=r"not a diagnose\.json"):
+        diagnose.main(["--merge", str(models["mib"].with_suffix(".json")), "-o", str(tmp_path / "e")])
+    with pytest.raises(SystemExit, match="nothing to diagnose"):
+        diagnose.main(["-o", str(tmp_path / "e")])
+
+
 def test_progress_counts_the_hurdles_between_start_and_end_and_refuses_other_tasks():
     # A policy that pushes full forward on every joint, and a random one: the distance is the torso's travel.
     found = mechanism.hurdle_progress("random", TASK, ENV_KWARGS, 2)
