@@ -265,6 +265,7 @@ def main() -> None:
     report = {
         "benchmark": "update_throughput" + ("_precision" if args.precision else "") + ("_compile" if args.compile else ""),
         "device": hardware.describe(device) + ("" if device.startswith("cuda") else f", {hardware.torch_threads()} threads"),
+        "cpu_model": hardware.cpu_model_id() or "not reported",  # two CPUs of one name stay apart
         "batch_size": args.batch_size,
         "timed_steps": args.steps,
         "rounds": args.rounds,
