@@ -80,7 +80,14 @@ from sb3_mib.experiments.scores import (
     seed_scores,
 )
 from sb3_mib.experiments.statistics import summarize
-from sb3_mib.experiments.tables import improvement_table, iqm_table, paper_table, robustness_table, seed_table
+from sb3_mib.experiments.tables import (
+    headline_table,
+    improvement_table,
+    iqm_table,
+    paper_table,
+    robustness_table,
+    seed_table,
+)
 from sb3_mib.experiments.zoo_runs import env_folder_name
 from sb3_mib.registry import METHODS, merge_kwargs, small_widths
 
@@ -366,6 +373,9 @@ def comparison_report(
     conditions = [c.name for c in zero_shot.conditions()] if zero_shot else []
     perturbed = [c for c in conditions if c != CLEAN]
     improvements = improvement_summary(results, reference, methods, conditions)
+    shown = [zero_shot.table_condition, NATURAL_BACKGROUNDS] if zero_shot else []
+    robustness = robustness_summary(results, methods, [CLEAN, *shown]) if zero_shot else {}
+    headline = headline_table(final_summary(results), robustness, improvements, reference, methods, shown)
     per_seed = seed_scores(results, conditions)
     curves = plot_curves(results, methods, out, "iqm_curves", profile, estimator="iqm")
     profiles = plot_profiles(results, methods, out, profile)
@@ -378,6 +388,9 @@ def comparison_report(
         "independent stratified-bootstrap interval (Agarwal et al., NeurIPS 2021, Sec. 4.3); 0.5 is no difference. "
         "The relative columns compare each seed's zero-shot return under a perturbation over its own clean return, "
         "so they ask which method loses less.\n\n"
+        "At a glance: the final return's IQM across seeds with its 95% stratified-bootstrap interval, each perturbed "
+        "return over the same seed's clean one (IQM [95% interval]), and P("
+        f"{methods_label(methods[:1])} > X) for each:\n\n{headline}\n\nEvery perturbation:\n\n"
         f"{improvement_table(improvements, reference, ['final', *perturbed])}\n\n"
         "The IQM learning curves (interquartile mean across seeds at each evaluation, 95% bootstrap band) and the "
         "performance profiles (the fraction of runs whose final return exceeds each threshold tau, 95% band):\n\n"

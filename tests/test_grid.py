@@ -317,7 +317,18 @@ def test_comparison_report_by_hand(tmp_path: Path):
     zero_shot = ZeroShot(noise_stds=(0.1,), table_std=0.1, episodes=2)
     written = learning.comparison_report(tmp_path, results, ["mib", "vanilla_sac"], zero_shot, "test", "cmd")
     assert written["improvement"][TASK]["vanilla_sac"][noise]["p"] == 0.5
-    assert "P(MIB > X)" in (tmp_path / "comparison.md").read_text()
+    report = (tmp_path / "comparison.md").read_text().splitlines()
+    # The headline: final IQM (two seeds: their mean), relative returns' IQMs, and P(MIB > X) beside each.
+    assert ("| task | method | seeds | final return, IQM | P(MIB > X), final | relative, white noise std 0.1, IQM | "
+            "P(MIB > X), relative, white noise std 0.1 | relative, natural backgrounds, IQM | "
+            "P(MIB > X), relative, natural backgrounds |") in report  # fmt: skip
+
+    def headline_cells(start: str) -> list[str]:
+        row = next(line for line in report if line.startswith(start))
+        return [cell.strip().split(" [")[0] for cell in row.strip("|").split("|")][4:]
+
+    assert headline_cells("| HurdleWalkerWalk-v0 | MIB | 2 | 150 [") == ["-", "0.70", "-", "0.75", "-"]  # no P of itself
+    assert headline_cells("| HurdleWalkerWalk-v0 | Vanilla SAC | 2 | 100 [") == ["0.75", "0.70", "0.50", "0.50", "0.62"]
     comparison = json.loads((tmp_path / "comparison.json").read_text())
     assert comparison["reference"] == "mib" and comparison["run_cpus"] == ["not recorded"]  # the fakes have no segments
     assert comparison["machine"] == learning.machine()

@@ -188,6 +188,45 @@ def improvement_table(summary: dict[str, dict[str, dict[str, Estimate]]], refere
     return markdown(header, rows)
 
 
+def headline_table(
+    finals: dict[str, dict[str, Estimate]],
+    robustness: dict[str, dict[str, dict[str, Estimate]]],
+    improvements: dict[str, dict[str, dict[str, Estimate]]],
+    reference: str,
+    methods: Sequence[str],
+    conditions: Sequence[str],
+) -> str:
+    """The grid's result in one table: per task and method, the seeds, the final return's IQM [95% CI] and, for each
+    perturbed condition, the relative return's IQM [95% CI]; beside each, P(reference > the method) with its interval
+    (``-`` on the reference's own row).
+
+    :param finals: :func:`sb3_mib.experiments.scores.final_summary`
+    :param robustness: :func:`sb3_mib.experiments.scores.robustness_summary` ({} without zero-shot results)
+    :param improvements: :func:`sb3_mib.experiments.scores.improvement_summary`
+    :param reference: the method the others are compared with
+    :param methods: row order
+    :param conditions: the perturbed conditions to show, in column order
+    """
+    ours = method_label(reference)
+    header = ["task", "method", "seeds", "final return, IQM", f"P({ours} > X), final"]
+    for condition in conditions:
+        header += [f"relative, {condition_label(condition)}, IQM", f"P({ours} > X), relative, {condition_label(condition)}"]
+    rows = []
+    for task, by_method in finals.items():
+        for method in methods:
+            if method not in by_method:
+                continue
+            p = improvements.get(task, {}).get(method, {})
+            row = [_task(task), method_label(method), str(by_method[method]["n"]), iqm_cell(by_method[method])]
+            row.append(improvement_cell(p["final"]) if "final" in p else "-")
+            for condition in conditions:
+                cell = robustness.get(task, {}).get(method, {}).get(condition)
+                row.append(iqm_cell(cell["relative"], ratio=True) if cell else "-")
+                row.append(improvement_cell(p[condition]) if condition in p else "-")
+            rows.append(row)
+    return markdown(header, rows)
+
+
 def seed_table(per_seed: dict[str, dict[str, dict[str, dict[int, float]]]], methods: Sequence[str]) -> str:
     """Every seed's number: one row per task, method and score, one column per seed (the data, no estimate).
 
