@@ -4,6 +4,10 @@ Cheetah Run at a few image sizes and batch sizes, each run in its own process wi
 
     MUJOCO_GL=egl python benchmarks/recipe_cost.py                          # 32px/b32, 32px/b128, 48px/b64, 48px/b128
     MUJOCO_GL=egl python benchmarks/recipe_cost.py --recipes 32:32 64:32 --method vanilla_sac
+    MUJOCO_GL=egl python benchmarks/recipe_cost.py --recipes 32:32:fp32 32:32:bf16  # one recipe in two precisions
+
+A recipe is SIZE:BATCH, or SIZE:BATCH:PRECISION (``fp32``, ``bf16``, ``auto``; without one, the method's default,
+fp32); the recipes run two at a time in the order given, so a pair is timed side by side.
 
 Each process fills 300 agent steps (200 random), then times 400 more with one gradient step each
 (``initial_burst=False``: no first burst of paper-size updates), 256-unit layers (the profile's). Results go to
@@ -23,7 +27,7 @@ TASK = "sb3_mib/HurdleCheetahRun-v0"
 FILL, TIMED = 300, 400
 
 
-def one(method: str, size: int, batch: int) -> float:
+def one(method: str, size: int, batch: int, precision: str | None = None) -> float:
     """Agent steps per second of one recipe, in this process (one torch thread)."""
     import gymnasium as gym
     import torch as th
@@ -34,24 +38,39 @@ def one(method: str, size: int, batch: int) -> float:
 
     th.set_num_threads(1)
     env = Monitor(gym.make(TASK, image_size=size, render_quality="fast"))
+    extra = {} if precision is None else {"precision": precision}
     model = make(method, env, seed=0, batch_size=batch, learning_starts=200, buffer_size=5000,
-                 policy_kwargs=small_widths(method), initial_burst=False)  # fmt: skip
+                 policy_kwargs=small_widths(method), initial_burst=False, **extra)  # fmt: skip
     model.learn(FILL)
     start = time.perf_counter()
     model.learn(TIMED, reset_num_timesteps=False)
     return TIMED / (time.perf_counter() - start)
 
 
+def name(recipe: str) -> str:
+    """``32:32:bf16`` -> ``32px batch 32 bf16``."""
+    size, batch, *precision = recipe.split(":")
+    return " ".join([f"{size}px batch {batch}", *precision])
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--recipes", nargs="+", default=["32:32", "32:128", "48:64", "48:128"], help="SIZE:BATCH")
+    parser.add_argument("--recipes", nargs="+", default=["32:32", "32:128", "48:64", "48:128"], help="SIZE:BATCH[:PRECISION]")
     parser.add_argument("--method", default="mib", help="a registry name (mib)")
     parser.add_argument("--output", type=Path, help="JSON file (benchmarks/results/recipe_cost_<cpu>.json)")
-    parser.add_argument("--one", help=argparse.SUPPRESS)  # SIZE:BATCH, in a child process
+    parser.add_argument("--one", help=argparse.SUPPRESS)  # a recipe, in a child process
     args = parser.parse_args()
+    for recipe in args.recipes:
+        parts = recipe.split(":")
+        if (
+            len(parts) not in (2, 3)
+            or not all(p.isdigit() for p in parts[:2])
+            or parts[2:] not in ([], ["fp32"], ["bf16"], ["auto"])
+        ):
+            raise SystemExit(f"--recipes {recipe}: expected SIZE:BATCH or SIZE:BATCH:PRECISION (fp32, bf16, auto)")
     if args.one:
-        size, batch = map(int, args.one.split(":"))
-        print(json.dumps(one(args.method, size, batch)))
+        size, batch, *precision = args.one.split(":")
+        print(json.dumps(one(args.method, int(size), int(batch), *precision)))
         return
     from sb3_mib import hardware
 
@@ -68,8 +87,7 @@ def main() -> None:
             if child.returncode:
                 raise SystemExit(f"the {recipe} run failed (exit {child.returncode})")
             rates[recipe] = float(out.strip().splitlines()[-1])
-            size, batch = recipe.split(":")
-            print(f"{args.method} {size}px batch {batch}: {rates[recipe]:.1f} agent steps/s", flush=True)
+            print(f"{args.method} {name(recipe)}: {rates[recipe]:.1f} agent steps/s", flush=True)
     cpu = hardware.cpu()
     result = {
         "benchmark": "recipe_cost",
@@ -78,7 +96,7 @@ def main() -> None:
         "cpu": f"{hardware.describe('cpu')}, {hardware.cpu_model_id() or 'model not reported'}",
         "setting": "one torch thread per process, two processes at a time, 256-unit layers, fast rendering, "
         f"{TIMED} timed agent steps after {FILL}",
-        "agent_steps_per_second": {f"{r.split(':')[0]}px_batch{r.split(':')[1]}": v for r, v in rates.items()},
+        "agent_steps_per_second": {name(r).replace(" ", "_").replace("_batch_", "_batch"): v for r, v in rates.items()},
     }
     output = args.output or Path(__file__).parent / "results" / f"recipe_cost_{cpu.isa.lower()}.json"
     output.write_text(json.dumps(result, indent=1) + "\n")
