@@ -59,7 +59,6 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
-import os
 import shlex
 import sys
 from collections.abc import Sequence
@@ -89,6 +88,7 @@ from sb3_mib.experiments.tables import (
     seed_table,
 )
 from sb3_mib.experiments.zoo_runs import env_folder_name
+from sb3_mib.hardware import machine
 from sb3_mib.registry import METHODS, merge_kwargs, small_widths
 
 HURDLE_TASKS = (
@@ -229,15 +229,6 @@ def grid_specs(
                     )
                 )
     return specs
-
-
-def machine() -> str:
-    """What the grid ran on, for the report: CPU cores and, when torch sees one, the GPU."""
-    from sb3_mib import hardware
-
-    gpu = f", GPU {hardware.describe('cuda')}" if hardware.cuda() is not None else ", no GPU"
-    model = f", {hardware.cpu_model_id()}" if hardware.cpu_model_id() else ""
-    return f"{os.cpu_count()} CPU cores ({hardware.describe('cpu')}{model}){gpu}"
 
 
 def random_reference(folder: Path, spec: RunSpec) -> list[float]:

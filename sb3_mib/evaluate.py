@@ -42,6 +42,7 @@ from sb3_mib.experiments.evaluation import (
 from sb3_mib.experiments.statistics import Estimate
 from sb3_mib.experiments.tables import evaluation_table
 from sb3_mib.experiments.zoo_runs import ModelRun, find_runs, read_run_config, resolve_model_path
+from sb3_mib.hardware import machine
 
 if TYPE_CHECKING:
     from stable_baselines3.common.base_class import BaseAlgorithm
@@ -172,6 +173,7 @@ def _main(args: argparse.Namespace) -> dict[str, dict[str, Estimate]]:
         "runs": [{**asdict(run), "path": str(run.path), "name": run.name} for run in runs],
         "statistics": "mean ± standard error across runs of each run's mean return; IQM across runs with a "
         f"95% percentile bootstrap CI ({args.bootstrap_reps} resamples of runs, as rliable)",
+        "machine": machine(),
     }
     paths = write_outputs(args.output_dir, rows, summary, table, metadata)
     print(f"\n{args.env}: {args.n_episodes} episodes per model and condition; mean ± s.e. across seeds, IQM [95% CI]\n")

@@ -88,6 +88,7 @@ def write_evaluation(folder: Path, monkeypatch: pytest.MonkeyPatch) -> Path:
     for model in models:
         Path(model.partition("=")[2]).write_bytes(b"")  # only the path is read: the rows are fixed
     monkeypatch.setattr(evaluate, "run_evaluation", lambda env_id, runs, conditions, **kwargs: fixed_rows(runs, conditions, 2))
+    monkeypatch.setattr(evaluate, "machine", lambda: MACHINE)  # evaluation.json names its CPU
     argv = ["--env", ENV_ID, "-n", "2", "--noise-stds", "0.1", "-o", "out", "--no-progress", "--bootstrap-reps", "300"]
     evaluate.main([*argv, *(arg for model in models for arg in ("--model", model))])
     return folder / "out"
