@@ -366,8 +366,8 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
     from sb3_mib import hardware
     from sb3_mib.experiments.tables import method_label
 
-    model = hardware.cpu_model_id() or "model not reported"
-    here = f"{hardware.describe('cpu')}, {model}, {hardware.torch_threads()} torch threads"
+    cpu_model = hardware.cpu_model_id() or "model not reported"
+    here = f"{hardware.describe('cpu')}, {cpu_model}, {hardware.torch_threads()} torch threads"
     diagnoses, labels, random, sources = merged(args.merge)
     for i, model in enumerate(args.models):
         diagnosis = {**diagnose_model(model, args, args.signals[i] if args.signals else None), "machine": here}
