@@ -300,7 +300,8 @@ def machine() -> str:
     """What a results file ran on: the CPU's cores, name and model and, when torch sees one, the GPU
     (``2 CPU cores (AMD EPYC (AVX2), AuthenticAMD family 25 model 1), no GPU``)."""
     gpu = f", GPU {describe('cuda')}" if cuda() is not None else ", no GPU"
-    model = f", {cpu_model_id()}" if cpu_model_id() else ""
+    model_id = cpu_model_id()  # one read of /proc/cpuinfo
+    model = f", {model_id}" if model_id else ""
     return f"{os.cpu_count()} CPU cores ({describe('cpu')}{model}){gpu}"
 
 
