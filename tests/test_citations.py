@@ -7,6 +7,7 @@ comments), the README and every Markdown page of ``docs/`` and ``benchmarks/``:
   names a file or folder that exists, and its ``#anchor``, on a Markdown page, a heading of that page;
 - a relative Markdown link of a page under ``benchmarks/`` points to a file that exists, and its anchor to a heading
   (``tests/test_readme.py`` checks the README's and ``docs/``'s links and anchors; its GitHub slugs serve here too);
+- a file git ignores (a model, a checkpoint) does not ship, though it may lie in this checkout: citing it fails too;
 - no text cites ``SPEC.md``, a "SPEC section", or an issue of the project by number: a reader outside has neither.
   Other projects' issues are cited by their URL.
 """
@@ -16,11 +17,12 @@ from __future__ import annotations
 import ast
 import io
 import re
+import subprocess
 import tokenize
 from pathlib import Path
 
 import pytest
-from test_readme import anchors, relative_links
+from test_readme import anchors, ignored_by_git, relative_links, shipped
 
 ROOT = Path(__file__).resolve().parents[1]
 TOP_FOLDERS = ("docs", "benchmarks", "tests", "hyperparams", "sb3_mib")
@@ -100,7 +102,7 @@ def missing_paths(root: Path, text: str) -> list[str]:
         if following and following in PLACEHOLDER_START:
             path = path.rpartition("/")[0]
         target = root / path
-        if not target.exists() and not target.with_name(target.name + ".py").is_file():  # a module: sb3_mib/zoo
+        if not shipped(target) and not shipped(target.with_name(target.name + ".py")):  # a module: sb3_mib/zoo
             missing.append(f"{match.group(0)}, which is not in the repository")
         elif anchor and target.suffix == ".md" and anchor not in anchors(target):
             missing.append(f"{match.group(0)}, whose page has no such heading")
@@ -120,7 +122,7 @@ def citation_problems(root: Path) -> list[str]:
             for link in relative_links(path):
                 linked, _, anchor = link.partition("#")
                 target = path.parent / linked if linked else path
-                if not target.exists():
+                if not shipped(target):
                     problems.append(f"{name}: links to {link}, which is not in the repository")
                 elif anchor and target.suffix == ".md" and anchor not in anchors(target):
                     problems.append(f"{name}: links to {link}, a heading its page does not have")
@@ -174,6 +176,22 @@ def test_what_a_command_reads_or_writes_is_not_a_citation(tiny_repository: Path)
         "docs/gone.md",
         "tests/gone.py",
     ], problems
+
+
+def test_a_file_git_ignores_does_not_ship_though_it_lies_in_the_checkout(tiny_repository: Path):
+    subprocess.run(["git", "init", "-q"], cwd=tiny_repository, check=True)
+    (tiny_repository / ".gitignore").write_text("*.zip\n")
+    (tiny_repository / "benchmarks" / "results" / "run" / "seed_0.zip").write_bytes(b"")
+    (tiny_repository / "docs" / "page.md").write_text(
+        "# Page\n\n## The defaults\n\nIts model: benchmarks/results/run/seed_0.zip\n"
+    )
+    problems = citation_problems(tiny_repository)
+    assert [problem.split(" names ")[1] for problem in problems] == [
+        "benchmarks/results/run/seed_0.zip, which is not in the repository"
+    ], problems
+    (tiny_repository / ".gitignore").write_text("")
+    ignored_by_git.cache_clear()
+    assert citation_problems(tiny_repository) == []
 
 
 @pytest.mark.parametrize(

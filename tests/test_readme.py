@@ -2,7 +2,8 @@
 
 - The README's two examples run as written (with a tiny budget in place of the paper's).
 - Every Python block of the README and ``docs/`` compiles; the blocks marked with :data:`EXEC_MARK` run on the tiny env.
-- Every relative link and picture points to a file that exists, and every ``#anchor`` to a heading of its page.
+- Every relative link and picture points to a file that ships (it exists and git does not ignore it), and every
+  ``#anchor`` to a heading of its page.
 - Every ``python -m sb3_mib.<module>`` and ``python benchmarks/<script>.py`` they mention names a file that exists.
 - The README's methods table is the registry, and the README stays under 200 lines.
 """
@@ -10,6 +11,8 @@
 from __future__ import annotations
 
 import re
+import subprocess
+from functools import cache
 from pathlib import Path
 
 import pytest
@@ -30,6 +33,17 @@ LINK = re.compile(r"!?\[[^\]]*\]\(([^)\s]+)\)")
 HEADING = re.compile(r"^#{1,6}\s+(.+?)\s*#*\s*$", flags=re.MULTILINE)
 MODULE_COMMAND = re.compile(r"python -m (sb3_mib(?:\.[A-Za-z_]\w*)+)")
 SCRIPT_COMMAND = re.compile(r"(?:python|bash) (benchmarks/\w[\w/-]*\.(?:py|sh))")
+
+
+@cache
+def ignored_by_git(target: Path) -> bool:
+    """Whether git ignores ``target``: it lies in this checkout but not in a clone. Outside a git work tree, never."""
+    check = subprocess.run(["git", "check-ignore", "-q", target.name], cwd=target.parent, capture_output=True)
+    return check.returncode == 0
+
+
+def shipped(target: Path) -> bool:
+    return target.exists() and not ignored_by_git(target)
 
 
 def name_of(page: Path) -> str:
@@ -170,7 +184,7 @@ def test_relative_links_point_to_files_that_exist():
             if not path:
                 continue  # an anchor on the same page: test_anchors_name_headings
             count += 1
-            if not (page.parent / path).exists():
+            if not shipped(page.parent / path):
                 missing.append(f"{name_of(page)} -> {target}")
     assert count >= 30, "the link pattern found too few links to check"
     assert not missing, "links to nothing:\n" + "\n".join(missing)
