@@ -367,7 +367,8 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
     from sb3_mib.experiments.tables import method_label
 
     cpu_model = hardware.cpu_model_id() or "model not reported"
-    here = f"{hardware.describe('cpu')}, {cpu_model}, {hardware.torch_threads()} torch threads"
+    threads = hardware.torch_threads()
+    here = f"{hardware.describe('cpu')}, {cpu_model}, {threads} torch thread{'' if threads == 1 else 's'}"
     diagnoses, labels, random, sources = merged(args.merge)
     for i, model in enumerate(args.models):
         diagnosis = {**diagnose_model(model, args, args.signals[i] if args.signals else None), "machine": here}
